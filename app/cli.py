@@ -1,0 +1,43 @@
+"""The ``glossplan`` command line. Each subcommand lives in ``app/commands/<name>.py`` and
+exposes ``add_parser(subparsers)`` and ``run(args) -> int``; :data:`app.commands.COMMANDS`
+lists them. Lengths on the command line and in ``--json`` output are in millimetres."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from app import __version__
+from app.commands import COMMANDS
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="glossplan",
+        description="Surgical planner for partial glossectomy on a biomechanical tongue model.",
+    )
+    parser.add_argument("--version", action="version", version=f"glossplan {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        module = importlib.import_module(f"app.commands.{name}")
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except (CliError, ValueError, KeyError, FileNotFoundError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"glossplan {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"glossplan {args.command}: interrupted", file=sys.stderr)
+        return 130

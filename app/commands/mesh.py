@@ -1,0 +1,62 @@
+"""``glossplan mesh``: build the voxel FE mesh of the built-in tongue and summarise it."""
+
+from __future__ import annotations
+
+import json
+import time
+
+MM3 = 1e-9  # m^3 per mm^3
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("mesh", help="build the voxel hex FE mesh of the built-in tongue")
+    p.add_argument(
+        "--element-volume",
+        type=float,
+        default=16.0,
+        metavar="MM3",
+        help="volume of each cubic element in mm^3 (paper: 16, 39, 141; default 16)",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from sim.tongue import preop_surface, preop_voxel_mesh
+
+    if not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    start = time.perf_counter()
+    surface = preop_surface()
+    vm = preop_voxel_mesh(args.element_volume * MM3)
+    seconds = time.perf_counter() - start
+    summary = {
+        "element_volume_mm3": args.element_volume,
+        "element_edge_mm": vm.spacing * 1e3,
+        "element_count": vm.mesh.element_count,
+        "node_count": vm.mesh.node_count,
+        "fixed_node_count": int(len(vm.mesh.fixed)),
+        "jaw_node_count": int(len(vm.jaw_nodes)),
+        "hyoid_node_count": int(len(vm.hyoid_nodes)),
+        "volume_cm3": vm.volume * 1e6,
+        "surface_volume_cm3": float(surface.volume) * 1e6,
+        "surface_triangle_count": int(len(surface.faces)),
+        "tip_position_mm": (vm.tip.positions(vm.mesh.hexes, vm.mesh.nodes)[0] * 1e3).tolist(),
+        "seconds": seconds,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(
+            f"Voxel FE mesh of the built-in tongue ({args.element_volume:g} mm^3 elements, "
+            f"edge {summary['element_edge_mm']:.2f} mm)\n"
+            f"  elements:      {summary['element_count']:,}\n"
+            f"  nodes:         {summary['node_count']:,} "
+            f"({summary['fixed_node_count']} fixed: {summary['jaw_node_count']} jaw, "
+            f"{summary['hyoid_node_count']} hyoid)\n"
+            f"  volume:        {summary['volume_cm3']:.1f} cm^3 "
+            f"(surface {summary['surface_volume_cm3']:.1f} cm^3, "
+            f"{summary['surface_triangle_count']:,} triangles)\n"
+            f"  built in:      {seconds:.2f} s"
+        )
+    return 0

@@ -1,0 +1,1 @@
+"""glossplan simulation core: pure functions on immutable values (SI units inside)."""
