@@ -17,18 +17,42 @@ def add_parser(sub) -> None:
         metavar="MM3",
         help="volume of each cubic element in mm^3 (paper: 16, 39, 141; default 16)",
     )
+    p.add_argument(
+        "--surface",
+        metavar="FILE",
+        help="mesh this watertight surface (STL/PLY/OBJ, millimetres) instead of the built-in "
+        "tongue; jaw and hyoid attachments are transferred from the built-in model",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(run=run)
 
 
+def load_surface_mm(path: str):
+    """A closed surface from a mesh file in millimetres, returned in metres."""
+    import trimesh
+
+    from sim.surface import check_closed_surface
+
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot read surface {path!r}: {exc}") from exc
+    mesh = trimesh.Trimesh(mesh.vertices * 1e-3, mesh.faces, process=True)
+    check_closed_surface(mesh)
+    return mesh
+
+
 def run(args) -> int:
-    from sim.tongue import preop_surface, preop_voxel_mesh
+    from sim.tongue import preop_surface, reference_attachments
+    from sim.voxel import voxelize
 
     if not args.element_volume > 0:
         raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
     start = time.perf_counter()
-    surface = preop_surface()
-    vm = preop_voxel_mesh(args.element_volume * MM3)
+    surface = preop_surface() if args.surface is None else load_surface_mm(args.surface)
+    vm = voxelize(
+        surface.vertices, surface.faces, args.element_volume * MM3, reference_attachments()
+    )
     seconds = time.perf_counter() - start
     summary = {
         "element_volume_mm3": args.element_volume,
@@ -48,7 +72,7 @@ def run(args) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(
-            f"Voxel FE mesh of the built-in tongue ({args.element_volume:g} mm^3 elements, "
+            f"Voxel FE mesh of {'the built-in tongue' if args.surface is None else args.surface} ({args.element_volume:g} mm^3 elements, "
             f"edge {summary['element_edge_mm']:.2f} mm)\n"
             f"  elements:      {summary['element_count']:,}\n"
             f"  nodes:         {summary['node_count']:,} "

@@ -1,0 +1,51 @@
+"""``glossplan mesh`` prints its summary and fails cleanly on bad input."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from app.cli import main
+
+
+def test_mesh_json(capsys):
+    assert main(["mesh", "--element-volume", "39", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("element_count", "node_count", "fixed_node_count", "volume_cm3",
+                "surface_volume_cm3", "seconds"):
+        assert key in out
+    assert out["element_count"] > 2000
+    assert abs(out["surface_volume_cm3"] - 102.3) < 2.0
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "1e-7"])
+def test_mesh_bad_element_volume_exits_nonzero_without_traceback(value):
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "mesh", "--element-volume", value, "--json"],
+        capture_output=True, text=True,
+    )
+    assert proc.returncode == 2
+    assert "error:" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_mesh_rejects_open_surface(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(40, 30, 30))
+    trimesh.Trimesh(box.vertices, box.faces[:-1]).export(tmp_path / "open.stl")
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "mesh", "--surface", str(tmp_path / "open.stl")],
+        capture_output=True, text=True,
+    )
+    assert proc.returncode == 2
+    assert "not watertight" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_mesh_of_a_user_surface(tmp_path, capsys):
+    import trimesh
+
+    trimesh.creation.icosphere(subdivisions=3, radius=25.0).export(tmp_path / "ball.stl")
+    assert main(["mesh", "--surface", str(tmp_path / "ball.stl"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["volume_cm3"] - 4 / 3 * 3.14159 * 2.5**3) < 2.0
