@@ -1,0 +1,168 @@
+"""The patient report: a self-contained HTML page (images inlined as base64 PNG), plus CSV.
+
+Input is the ``results`` dictionary that ``glossplan evaluate`` writes to results.json
+(millimetres, labelled), so the report can be rebuilt from a saved results.json alone.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+from collections.abc import Mapping
+
+import numpy as np
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def travel_chart_png(maneuvers: Mapping[str, Mapping[str, float]]) -> bytes:
+    """Grouped bar chart of the tip's travelled distance (mm) per maneuver and model variant
+    (the paper's Figure 10)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(maneuvers)
+    variants = list(next(iter(maneuvers.values()))) if names else []
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    width = 0.8 / max(len(variants), 1)
+    cmap = plt.get_cmap("viridis")
+    for k, variant in enumerate(variants):
+        values = [maneuvers[m].get(variant, np.nan) for m in names]
+        colour = "0.25" if variant == "preop" else cmap(k / max(len(variants) - 1, 1))
+        ax.bar(
+            np.arange(len(names)) + (k - (len(variants) - 1) / 2) * width,
+            values,
+            width,
+            label=variant,
+            color=colour,
+        )
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylabel("tongue-tip travelled distance (mm)")
+    ax.set_title("Predicted mobility per maneuver and model variant")
+    ax.legend(fontsize=8, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    ax.grid(axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> bytes:
+    """Side-by-side renderings of surfaces: ``views`` maps a title to (vertices mm (V, 3),
+    faces (F, 3), optional per-face bool mask drawn grey, e.g. fibrosis or resection)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = plt.figure(figsize=(4.5 * len(views), 4.5))
+    for i, (title, (v, f, grey)) in enumerate(views.items()):
+        ax = fig.add_subplot(1, len(views), i + 1, projection="3d")
+        tri = v[f]
+        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        light = np.clip(normals @ np.array([-0.4, 0.5, 0.75]), 0.15, 1.0)[:, None]
+        base = np.where(
+            (grey if grey is not None else np.zeros(len(f), bool))[:, None],
+            np.array([[0.55, 0.55, 0.55]]),
+            np.array([[0.85, 0.45, 0.45]]),
+        )
+        ax.add_collection3d(Poly3DCollection(tri, facecolors=base * light, linewidths=0))
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        c, r = (lo + hi) / 2, (hi - lo).max() / 2
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+        ax.view_init(elev=25, azim=-60)
+        ax.set_title(title)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+    return _png(fig)
+
+
+def results_csv(results: Mapping) -> str:
+    """One row per maneuver and variant: travelled distance (mm) and final tip position (mm)."""
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["maneuver", "variant", "travelled_distance_mm"])
+    for maneuver, per_variant in results["maneuvers"].items():
+        for variant, distance in per_variant.items():
+            writer.writerow([maneuver, variant, f"{distance:.4f}"])
+    return out.getvalue()
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _img(png: bytes, alt: str) -> str:
+    data = base64.b64encode(png).decode("ascii")
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
+    """The self-contained report page. ``images`` maps a caption to PNG bytes."""
+    man = results["maneuvers"]
+    variants = list(next(iter(man.values()))) if man else []
+    travel_rows = [[m] + [f"{man[m][v]:.1f}" for v in variants] for m in man]
+    asym = results.get("asymmetry", {})
+    asym_rows = [
+        [v, f"{a['left_mm']:.1f}", f"{a['right_mm']:.1f}", f"{a['left_minus_right_mm']:+.1f}"]
+        for v, a in asym.items()
+    ]
+    stage_rows = [[k, f"{s:.1f}"] for k, s in results.get("stages", {}).items()]
+    checks = []
+    for section in ("resection", "suture", "postop"):
+        for key, value in results.get(section, {}).items():
+            if isinstance(value, float):
+                value = f"{value:.3f}"
+            checks.append([section, key, value])
+    plan_json = html.escape(str(results.get("plan", {})))
+    figures = "".join(
+        f"<figure>{_img(png, cap)}<figcaption>{html.escape(cap)}</figcaption></figure>"
+        for cap, png in images.items()
+    )
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<title>glossplan report: {html.escape(str(results.get("case", "")))}</title>
+<style>
+body {{ font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }}
+table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
+th, td {{ border: 1px solid #bbb; padding: 3px 8px; text-align: right; }}
+th:first-child, td:first-child {{ text-align: left; }}
+figure {{ margin: 1em 0; }} img {{ max-width: 100%; }}
+.note {{ color: #555; font-size: 0.9em; }}
+</style></head><body>
+<h1>Predicted tongue mobility after partial glossectomy</h1>
+<p class="note">Case <b>{html.escape(str(results.get("case", "")))}</b>, glossplan
+{html.escape(str(results.get("software_version", "")))}, element volume
+{results.get("element_volume_mm3", "")} mm&sup3;. A biomechanical prediction to support
+counselling, not a measurement. Model: Buchaillard et al. 2009 tongue (ArtiSynth Models),
+method after Voskuilen et al. 2019.</p>
+{figures}
+<h2>Tongue-tip travelled distance (mm)</h2>
+{_table(travel_rows, ["maneuver"] + variants)}
+<h2>Left-right asymmetry (mm)</h2>
+{_table(asym_rows, ["variant", "left", "right", "left - right"])}
+<h2>Checks</h2>
+{_table(checks, ["stage", "quantity", "value"])}
+<h2>Time per stage (s)</h2>
+{_table(stage_rows, ["stage", "seconds"])}
+<h2>Plan parameters</h2>
+<pre>{plan_json}</pre>
+</body></html>
+"""

@@ -1,0 +1,55 @@
+"""The HTML report is self-contained and shows every maneuver and variant."""
+
+import csv
+import io
+
+import numpy as np
+import trimesh
+
+from app.report import render_html, results_csv, shapes_png, travel_chart_png
+
+
+def _results():
+    variants = ["preop", "postop", "7mm_x6", "14mm_x24"]
+    maneuvers = {
+        m: {v: 10.0 - i for i, v in enumerate(variants)}
+        for m in ("forward", "up", "down", "left", "right")
+    }
+    return {
+        "case": "demo",
+        "software_version": "0.1.0",
+        "element_volume_mm3": 141,
+        "maneuvers": maneuvers,
+        "asymmetry": {
+            v: {"left_mm": 9.0, "right_mm": 8.0, "left_minus_right_mm": 1.0} for v in variants
+        },
+        "stages": {"resection": 0.5, "suture": 3.0},
+        "resection": {"removed_volume_cm3": 1.2, "surface_watertight": True},
+        "plan": {"fibrosis": [7, 6]},
+    }
+
+
+def test_csv_has_one_row_per_maneuver_and_variant():
+    rows = list(csv.DictReader(io.StringIO(results_csv(_results()))))
+    assert len(rows) == 5 * 4
+    np.testing.assert_allclose(float(rows[1]["travelled_distance_mm"]), 9.0)
+
+
+def test_html_is_self_contained():
+    ico = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    images = {
+        "chart": travel_chart_png(_results()["maneuvers"]),
+        "shapes": shapes_png(
+            {
+                "pre-op": (ico.vertices, ico.faces, None),
+                "post-op": (ico.vertices, ico.faces, np.arange(len(ico.faces)) % 2 == 0),
+            }
+        ),
+    }
+    page = render_html(_results(), images)
+    assert page.count("data:image/png;base64,") == 2
+    assert "http://" not in page and "https://" not in page and "<script" not in page
+    for word in ("forward", "left", "14mm_x24", "0.1.0", "removed_volume_cm3"):
+        assert word in page
+    for png in images.values():
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
