@@ -35,5 +35,6 @@ class MuscleField:
         """A new field with the same samples at new positions and directions (normalised)."""
         d = np.asarray(directions, dtype=float)
         n = np.linalg.norm(d, axis=1, keepdims=True)
-        return MuscleField(np.asarray(points, float), d / np.where(n > 0, n, 1.0), self.bundle,
-                           self.bundle_names)
+        return MuscleField(
+            np.asarray(points, float), d / np.where(n > 0, n, 1.0), self.bundle, self.bundle_names
+        )

@@ -12,8 +12,14 @@ from app.cli import main
 def test_mesh_json(capsys):
     assert main(["mesh", "--element-volume", "39", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("element_count", "node_count", "fixed_node_count", "volume_cm3",
-                "surface_volume_cm3", "seconds"):
+    for key in (
+        "element_count",
+        "node_count",
+        "fixed_node_count",
+        "volume_cm3",
+        "surface_volume_cm3",
+        "seconds",
+    ):
         assert key in out
     assert out["element_count"] > 2000
     assert abs(out["surface_volume_cm3"] - 102.3) < 2.0
@@ -23,7 +29,8 @@ def test_mesh_json(capsys):
 def test_mesh_bad_element_volume_exits_nonzero_without_traceback(value):
     proc = subprocess.run(
         [sys.executable, "-m", "app", "mesh", "--element-volume", value, "--json"],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "Traceback" not in proc.stderr
@@ -36,7 +43,8 @@ def test_mesh_rejects_open_surface(tmp_path):
     trimesh.Trimesh(box.vertices, box.faces[:-1]).export(tmp_path / "open.stl")
     proc = subprocess.run(
         [sys.executable, "-m", "app", "mesh", "--surface", str(tmp_path / "open.stl")],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2
     assert "not watertight" in proc.stderr and "Traceback" not in proc.stderr

@@ -48,7 +48,8 @@ def test_embedding_follows_an_affine_deformation(meshes):
     b = np.array([0.001, -0.002, 0.003])
     x = vm.mesh.nodes @ A.T + b
     np.testing.assert_allclose(
-        vm.surface_embedding.positions(vm.mesh.hexes, x), vm.surface_vertices @ A.T + b,
+        vm.surface_embedding.positions(vm.mesh.hexes, x),
+        vm.surface_vertices @ A.T + b,
         atol=1e-12,
     )
 
@@ -76,8 +77,9 @@ def test_tip_is_the_most_anterior_region(meshes):
 
 def test_inside_test_on_a_sphere_converges():
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.02)
-    att = Attachments(jaw=np.array([[0, 0, -0.02]]), hyoid=np.array([[0.02, 0, 0]]),
-                      tip=np.array([-0.02, 0, 0]))
+    att = Attachments(
+        jaw=np.array([[0, 0, -0.02]]), hyoid=np.array([[0.02, 0, 0]]), tip=np.array([-0.02, 0, 0])
+    )
     errors = []
     for ev in (64e-9, 8e-9, 1e-9):
         vm = voxelize(sphere.vertices, sphere.faces, ev, att)
@@ -86,8 +88,9 @@ def test_inside_test_on_a_sphere_converges():
     assert errors[-1] < errors[0]
 
 
-@pytest.mark.parametrize("ev, message", [(0.0, "positive"), (-1e-9, "positive"),
-                                         (1e-15, "elements")])
+@pytest.mark.parametrize(
+    "ev, message", [(0.0, "positive"), (-1e-9, "positive"), (1e-15, "elements")]
+)
 def test_bad_element_volume(ev, message):
     s = preop_surface()
     with pytest.raises(VoxelMeshError, match=message):

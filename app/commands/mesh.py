@@ -71,8 +71,9 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
+        source = "the built-in tongue" if args.surface is None else args.surface
         print(
-            f"Voxel FE mesh of {'the built-in tongue' if args.surface is None else args.surface} ({args.element_volume:g} mm^3 elements, "
+            f"Voxel FE mesh of {source} ({args.element_volume:g} mm^3 elements, "
             f"edge {summary['element_edge_mm']:.2f} mm)\n"
             f"  elements:      {summary['element_count']:,}\n"
             f"  nodes:         {summary['node_count']:,} "
