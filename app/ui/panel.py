@@ -1,0 +1,187 @@
+"""The planner's control panel: GUI elements of one browser tab, grouped by plan stage.
+
+:func:`build_panel` only creates the elements and returns their handles; the session wiring in
+:mod:`app.ui.app` attaches the callbacks. Lengths are in millimetres and say so in each label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import viser
+
+from app.ui.muscle_glyphs import GROUP_COLOURS
+
+VIEW_MODES = ("pre-op", "post-op", "side by side")
+
+
+@dataclass(frozen=True)
+class VolumeRanges:
+    """Slider ranges and defaults of the resection-volume parameters (mm, scale factor)."""
+
+    apex_depth_mm: tuple[float, float, float] = (2.0, 25.0, 8.0)
+    halfway_scale: tuple[float, float, float] = (0.2, 1.5, 0.8)
+    halfway_depth_mm: tuple[float, float, float] = (0.5, 20.0, 4.0)
+
+
+@dataclass(frozen=True)
+class Panel:
+    """Handles of one tab's GUI elements."""
+
+    status: viser.GuiMarkdownHandle
+    show_tongue: viser.GuiCheckboxHandle
+    show_fe_mesh: viser.GuiCheckboxHandle
+    show_attachments: viser.GuiCheckboxHandle
+    show_palate: viser.GuiCheckboxHandle
+    show_muscles: viser.GuiCheckboxHandle
+    view_mode: viser.GuiDropdownHandle
+    muscle_groups: dict[str, viser.GuiCheckboxHandle]
+    delineation_info: viser.GuiMarkdownHandle
+    undo_point: viser.GuiButtonHandle
+    clear_points: viser.GuiButtonHandle
+    apex_depth_mm: viser.GuiSliderHandle
+    halfway_scale: viser.GuiSliderHandle
+    halfway_depth_mm: viser.GuiSliderHandle
+    show_handles: viser.GuiCheckboxHandle
+    resect: viser.GuiButtonHandle
+    suture: viser.GuiButtonHandle
+    build_postop: viser.GuiButtonHandle
+    undo_step: viser.GuiButtonHandle
+    cancel: viser.GuiButtonHandle
+    progress: viser.GuiProgressBarHandle
+    progress_label: viser.GuiMarkdownHandle
+    fibrosis_extent_mm: viser.GuiSliderHandle
+    fibrosis_stiffness: viser.GuiDropdownHandle
+    run_maneuvers: viser.GuiButtonHandle
+    chart: viser.GuiImageHandle
+    table: viser.GuiMarkdownHandle
+    save_plan: viser.GuiButtonHandle
+    load_plan: viser.GuiUploadButtonHandle
+    download_meshes: viser.GuiButtonHandle
+    download_report: viser.GuiButtonHandle
+
+
+def legend_html(groups: tuple[str, ...]) -> str:
+    """A colour legend of the muscle groups (paper Figure 2's colours are ours to choose)."""
+    items = "".join(
+        f'<span style="display:inline-block;margin:0 8px 2px 0;white-space:nowrap">'
+        f'<span style="display:inline-block;width:10px;height:10px;margin-right:3px;'
+        f'background:rgb{GROUP_COLOURS[g]}"></span>{g}</span>'
+        for g in groups
+    )
+    return f'<div style="font-size:0.8em;line-height:1.4">{items}</div>'
+
+
+def build_panel(
+    gui: viser.GuiApi, groups: tuple[str, ...], ranges: VolumeRanges | None = None
+) -> Panel:
+    """Create the panel of one tab in ``gui`` (a client's ``client.gui``)."""
+    import numpy as np
+
+    ranges = ranges or VolumeRanges()
+    gui.configure_theme(control_layout="floating", control_width="medium", dark_mode=False)
+    status = gui.add_markdown("**glossplan**: connecting to a new session…")
+
+    with gui.add_folder("View"):
+        show_tongue = gui.add_checkbox("Tongue surface", True)
+        show_fe_mesh = gui.add_checkbox("FE mesh", False, hint="outer edges of the hex mesh")
+        show_attachments = gui.add_checkbox(
+            "Attachments", True, hint="fixed nodes: jaw (blue) and hyoid (green)"
+        )
+        show_palate = gui.add_checkbox("Palate", True)
+        show_muscles = gui.add_checkbox("Muscle directions", False)
+        view_mode = gui.add_dropdown("Show", VIEW_MODES, initial_value="pre-op")
+
+    with gui.add_folder("Muscles", expand_by_default=False):
+        gui.add_html(legend_html(groups))
+        muscle_groups = {g: gui.add_checkbox(g, True) for g in groups}
+
+    with gui.add_folder("Delineation"):
+        delineation_info = gui.add_markdown("Click on the tongue to add points.")
+        undo_point = gui.add_button("Undo last point", icon=viser.Icon.ARROW_BACK_UP)
+        clear_points = gui.add_button("Clear points", icon=viser.Icon.TRASH)
+
+    with gui.add_folder("Resection volume"):
+        apex_depth_mm = gui.add_slider("Apex depth (mm)", *_range(ranges.apex_depth_mm, 0.5))
+        halfway_scale = gui.add_slider("Halfway scale", *_range(ranges.halfway_scale, 0.05))
+        halfway_depth_mm = gui.add_slider(
+            "Halfway depth (mm)", *_range(ranges.halfway_depth_mm, 0.5)
+        )
+        show_handles = gui.add_checkbox(
+            "Drag handles", True, hint="drag the apex and halfway handles in the scene"
+        )
+
+    with gui.add_folder("Plan steps"):
+        resect = gui.add_button("1. Resect", icon=viser.Icon.SCISSORS)
+        suture = gui.add_button("2. Suture", icon=viser.Icon.NEEDLE)
+        build_postop = gui.add_button("3. Build post-op model", icon=viser.Icon.CUBE)
+        undo_step = gui.add_button("Undo last step", icon=viser.Icon.ARROW_BACK_UP)
+        cancel = gui.add_button("Cancel", icon=viser.Icon.PLAYER_STOP, color="red")
+        progress_label = gui.add_markdown("")
+        progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+
+    with gui.add_folder("Fibrosis"):
+        fibrosis_extent_mm = gui.add_slider(
+            "Extent (mm)", 0.0, 20.0, 0.5, 7.0, marks=((7.0, "7"), (14.0, "14"))
+        )
+        fibrosis_stiffness = gui.add_dropdown(
+            "Stiffness factor", ("1", "6", "12", "24"), initial_value="6"
+        )
+
+    with gui.add_folder("Outcome"):
+        run_maneuvers = gui.add_button("Run maneuvers", icon=viser.Icon.PLAYER_PLAY)
+        chart = gui.add_image(np.full((8, 8, 3), 255, np.uint8), visible=False)
+        table = gui.add_markdown("")
+
+    with gui.add_folder("Plan file"):
+        save_plan = gui.add_button("Save plan", icon=viser.Icon.DEVICE_FLOPPY)
+        load_plan = gui.add_upload_button(
+            "Load plan", icon=viser.Icon.UPLOAD, mime_type="application/json"
+        )
+        download_meshes = gui.add_button("Download meshes", icon=viser.Icon.DOWNLOAD)
+        download_report = gui.add_button("Download report", icon=viser.Icon.FILE_TEXT)
+
+    return Panel(
+        status=status,
+        show_tongue=show_tongue,
+        show_fe_mesh=show_fe_mesh,
+        show_attachments=show_attachments,
+        show_palate=show_palate,
+        show_muscles=show_muscles,
+        view_mode=view_mode,
+        muscle_groups=muscle_groups,
+        delineation_info=delineation_info,
+        undo_point=undo_point,
+        clear_points=clear_points,
+        apex_depth_mm=apex_depth_mm,
+        halfway_scale=halfway_scale,
+        halfway_depth_mm=halfway_depth_mm,
+        show_handles=show_handles,
+        resect=resect,
+        suture=suture,
+        build_postop=build_postop,
+        undo_step=undo_step,
+        cancel=cancel,
+        progress=progress,
+        progress_label=progress_label,
+        fibrosis_extent_mm=fibrosis_extent_mm,
+        fibrosis_stiffness=fibrosis_stiffness,
+        run_maneuvers=run_maneuvers,
+        chart=chart,
+        table=table,
+        save_plan=save_plan,
+        load_plan=load_plan,
+        download_meshes=download_meshes,
+        download_report=download_report,
+    )
+
+
+def _range(spec: tuple[float, float, float], step: float) -> tuple[float, float, float, float]:
+    lo, hi, default = spec
+    return lo, hi, step, default
+
+
+def set_enabled(button: viser.GuiButtonHandle, enabled: bool, why_not: str) -> None:
+    """Enable a control, or disable it with a hint that says why it does not apply."""
+    button.disabled = not enabled
+    button.hint = None if enabled else why_not
