@@ -1,0 +1,257 @@
+"""The two muscle-driven tongue models as values, and the excitations that drive them.
+
+- ``reference``: the Buchaillard hex mesh (740 elements) with every bundle as string muscles,
+  ArtiSynth's force distribution, and activation stiffening.
+- ``voxel``: a voxel hex mesh with Blemker element muscles resampled from the muscle field
+  (maximum stress per bundle calibrated by equal work, :mod:`sim.muscles.calibration`); the
+  styloglossus is a string muscle between points embedded in the voxel mesh and the fixed
+  styloid points.
+
+Excitations are a mapping name -> value in [0, 1]; a name is a group (``GGP``: both sides) or a
+bundle (``GGP_L``). A bundle's excitation is the sum of its own value and its group's, clipped
+to 1 (ArtiSynth adds exciter and bundle excitations). Activation stiffening (ArtiSynth's
+``FemMuscleStiffener``): each element's Mooney-Rivlin coefficients and bulk modulus are scaled
+by ``1 + 9 a``, ``a`` the summed excitation of the bundles in the element, clipped to [0, 1].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from sim.hexmesh import EmbeddedPoints, HexMesh
+from sim.muscle_field import MuscleField
+from sim.muscles.calibration import calibrated_sigma_max, field_bundle_volumes
+from sim.muscles.elements import ElementMuscles, element_muscles
+from sim.muscles.field import DEFAULT_SPACING, reference_muscle_field
+from sim.muscles.strings import BoundStrings, bind_strings, reference_string_muscles
+from sim.reference import GROUPS, load_reference
+from sim.tongue import preop_surface, preop_voxel_mesh, reference_hexmesh
+from sim.voxel import VoxelMesh
+
+STRING_BUNDLES_VOXEL = ("STY_L", "STY_R")
+"""Bundles that stay string muscles in the voxel model."""
+
+STIFFENING_FACTOR = 9.0
+"""Activation stiffening: stiffness x (1 + 9 a)."""
+
+
+class ExcitationError(ValueError):
+    """Excitations name an unknown muscle or a value outside [0, 1]."""
+
+
+@dataclass(frozen=True)
+class TongueModel:
+    """A muscle-driven tongue.
+
+    ``kind``: ``"reference"`` or ``"voxel"``. ``mesh``: the hex FE mesh (fixed nodes set).
+    ``tip``: the tongue-tip point embedded in ``mesh``. ``bundle_names``: the 21 bundles;
+    excitation vectors (B,) follow this order. ``fibres``: the element-muscle entries driven
+    by the Blemker law (empty for the reference model) with ``sigma_max`` (B,) Pa per bundle.
+    ``strings``: string muscles bound to the mesh. ``members`` (E, B) bool: which bundles each
+    element belongs to (for activation stiffening). ``voxel``: the voxel mesh, if any.
+    """
+
+    kind: str
+    mesh: HexMesh
+    tip: EmbeddedPoints
+    bundle_names: tuple[str, ...]
+    fibres: ElementMuscles
+    sigma_max: np.ndarray
+    strings: BoundStrings
+    members: np.ndarray
+    activation_stiffening: bool = True
+    voxel: VoxelMesh | None = None
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        return GROUPS
+
+    def tip_position(self, x: np.ndarray) -> np.ndarray:
+        """(3,) tip position for nodal positions ``x`` (N, 3), m."""
+        return self.tip.positions(self.mesh.hexes, x)[0]
+
+    def excitation_vector(self, excitations: Mapping[str, float]) -> np.ndarray:
+        """(B,) bundle excitations from a name -> value mapping (module docstring)."""
+        return excitation_vector(self.bundle_names, excitations)
+
+    def stiffness_scale(self, excitation: np.ndarray) -> np.ndarray:
+        """(E,) per-element stiffness multiplier 1 + 9 a (ones without stiffening)."""
+        if not self.activation_stiffening:
+            return np.ones(self.mesh.element_count)
+        a = np.clip(self.members.astype(float) @ np.asarray(excitation, float), 0.0, 1.0)
+        return 1.0 + STIFFENING_FACTOR * a
+
+    def with_stiffening(self, on: bool) -> TongueModel:
+        return TongueModel(
+            self.kind,
+            self.mesh,
+            self.tip,
+            self.bundle_names,
+            self.fibres,
+            self.sigma_max,
+            self.strings,
+            self.members,
+            bool(on),
+            self.voxel,
+        )
+
+
+def muscle_names(bundle_names: tuple[str, ...]) -> tuple[str, ...]:
+    """Every accepted excitation name: the groups, then the bundles."""
+    groups = tuple(g for g in GROUPS if any(_group(n) == g for n in bundle_names))
+    return groups + tuple(bundle_names)
+
+
+def _group(bundle: str) -> str:
+    return bundle[:-2] if bundle.endswith(("_L", "_R")) else bundle
+
+
+def excitation_vector(
+    bundle_names: tuple[str, ...], excitations: Mapping[str, float]
+) -> np.ndarray:
+    """(B,) bundle excitations; raises :class:`ExcitationError` naming the bad entry."""
+    out = np.zeros(len(bundle_names))
+    known = muscle_names(bundle_names)
+    for name, value in dict(excitations).items():
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ExcitationError(
+                f"excitation of {name!r} must be a number in [0, 1], got {value!r}"
+            ) from None
+        if not np.isfinite(v) or v < 0.0 or v > 1.0:
+            raise ExcitationError(f"excitation of {name!r} must lie in [0, 1], got {value!r}")
+        hit = [i for i, b in enumerate(bundle_names) if b == name or _group(b) == name]
+        if not hit:
+            groups = ", ".join(g for g in known if g in GROUPS)
+            raise ExcitationError(
+                f"unknown muscle {name!r}; use a group ({groups}) or a bundle "
+                f"({', '.join(bundle_names)})"
+            )
+        out[hit] += v
+    return np.minimum(out, 1.0)
+
+
+@lru_cache(maxsize=2)
+def builtin_field(spacing: float = DEFAULT_SPACING) -> MuscleField:
+    """The pre-op muscle field of the built-in tongue (cached value)."""
+    s = preop_surface()
+    return reference_muscle_field(load_reference(), s.vertices, s.faces, spacing=spacing)
+
+
+@lru_cache(maxsize=1)
+def builtin_sigma_max() -> np.ndarray:
+    """(B,) Pa: calibrated element maximum stress of each bundle of the built-in tongue."""
+    field = builtin_field()
+    vol = field_bundle_volumes(field, DEFAULT_SPACING)
+    sig = calibrated_sigma_max(reference_string_muscles(load_reference()), vol)
+    sig.setflags(write=False)
+    return sig
+
+
+@lru_cache(maxsize=1)
+def reference_model() -> TongueModel:
+    """The Buchaillard model with string muscles (cached value)."""
+    ref = load_reference()
+    mesh = reference_hexmesh(ref)
+    strings = reference_string_muscles(ref)
+    node_of_point = np.arange(len(ref.nodes))
+    node_of_point[list(ref.styloid_nodes.values())] = -1
+    bound = bind_strings(strings, node_of_point=node_of_point, node_count=mesh.node_count)
+    names = tuple(m.name for m in ref.muscles)
+    members = np.zeros((mesh.element_count, len(names)), dtype=bool)
+    for b, m in enumerate(ref.muscles):
+        members[m.elements, b] = True
+    tip_node = ref.named_nodes["tip"]
+    tip_elem = int(np.flatnonzero((ref.hexes == tip_node).any(axis=1))[0])
+    weights = (ref.hexes[tip_elem] == tip_node).astype(float)[None, :]
+    tip = EmbeddedPoints(element=np.array([tip_elem]), weights=weights)
+    empty = ElementMuscles(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), names)
+    return TongueModel(
+        kind="reference",
+        mesh=mesh,
+        tip=tip,
+        bundle_names=names,
+        fibres=empty,
+        sigma_max=np.zeros(len(names)),
+        strings=bound,
+        members=members,
+    )
+
+
+def voxel_model_from(
+    vm: VoxelMesh, field: MuscleField, sigma_max: np.ndarray, strings=None
+) -> TongueModel:
+    """A voxel model from any voxel mesh and muscle field (e.g. after surgery).
+
+    ``sigma_max`` (B,) Pa: per-bundle element stress (use the pre-op calibration);
+    ``strings``: the string muscles in space (default: the reference styloglossus fibres).
+    """
+    if strings is None:
+        strings = reference_string_muscles(load_reference(), STRING_BUNDLES_VOXEL)
+    all_entries = element_muscles(vm, field)
+    fibres = all_entries.without_bundles(STRING_BUNDLES_VOXEL)
+    free = ~strings.fixed
+    used = np.zeros(len(strings.points), dtype=bool)
+    used[strings.segments.ravel()] = True
+    # embed only the points that the segments use (unused reference nodes stay unbound)
+    pts = strings.points[free & used]
+    embedding = vm.embed(pts)
+    sub = _compact_points(strings, free & used)
+    bound = bind_strings(
+        sub, embedding=embedding, hexes=vm.mesh.hexes, node_count=vm.mesh.node_count
+    )
+    return TongueModel(
+        kind="voxel",
+        mesh=vm.mesh,
+        tip=vm.tip,
+        bundle_names=field.bundle_names,
+        fibres=fibres,
+        sigma_max=np.asarray(sigma_max, dtype=float),
+        strings=bound,
+        members=all_entries.membership(vm.mesh.element_count),
+        voxel=vm,
+    )
+
+
+def _compact_points(strings, keep_free: np.ndarray):
+    """The strings with only the used free points and the fixed points, re-indexed."""
+    from sim.muscles.strings import StringMuscles
+
+    keep = keep_free | strings.fixed
+    order = np.concatenate([np.flatnonzero(keep_free), np.flatnonzero(strings.fixed)])
+    new_index = np.full(len(strings.points), -1, dtype=np.int64)
+    new_index[order] = np.arange(len(order))
+    seg = new_index[strings.segments]
+    if (seg < 0).any() or not keep.any():
+        raise ValueError("string segments use points that were dropped")
+    return StringMuscles(
+        strings.points[order],
+        strings.fixed[order],
+        seg,
+        strings.bundle,
+        strings.fascicle,
+        strings.max_force,
+        strings.bundle_names,
+    )
+
+
+@lru_cache(maxsize=4)
+def voxel_model(element_volume: float) -> TongueModel:
+    """The pre-op voxel model of the built-in tongue; ``element_volume`` in m^3 (cached)."""
+    return voxel_model_from(preop_voxel_mesh(element_volume), builtin_field(), builtin_sigma_max())
+
+
+def tongue_model(kind: str, element_volume: float | None = None) -> TongueModel:
+    """``"reference"`` or ``"voxel"`` (``element_volume`` m^3 needed for voxel)."""
+    if kind == "reference":
+        return reference_model()
+    if kind == "voxel":
+        if element_volume is None or not element_volume > 0:
+            raise ValueError(f"a voxel model needs a positive element volume, got {element_volume}")
+        return voxel_model(float(element_volume))
+    raise ValueError(f"unknown model {kind!r}; use 'reference' or 'voxel'")
