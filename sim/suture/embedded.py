@@ -1,0 +1,77 @@
+"""Force terms acting on combinations of FE nodes: the points (and point differences) carried
+by a hex mesh through trilinear embedding weights.
+
+A term acts on ``P`` vector quantities ``q_p = sum_m w[p, m] * x[n[p, m]]`` (an embedded point
+has 8 nodes and weights summing to one; the difference of two embedded points has 16 nodes
+and weights ``[w_a, -w_b]``). Given the generalised force ``f_p`` (P, 3) conjugate to ``q_p``
+and its stiffness ``k_p = -d f_p / d q_p`` (P, 3, 3), the nodal force is
+``F[n] = sum w f_p`` and the nodal stiffness ``K = -dF/dx`` has the blocks
+``K[n_a, n_b] = sum_p w_pa w_pb k_p``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from sim.hexmesh import EmbeddedPoints
+
+
+@dataclass(frozen=True)
+class NodeCombination:
+    """``P`` vector quantities ``q_p = sum_m weights[p, m] * x[nodes[p, m]]``.
+
+    ``nodes``: (P, M) int; ``weights``: (P, M) float.
+    """
+
+    nodes: np.ndarray
+    weights: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """(P, 3) the quantities at nodal positions ``x`` (N, 3)."""
+        return np.einsum("pm,pmd->pd", self.weights, x[self.nodes])
+
+    def subset(self, rows: np.ndarray) -> NodeCombination:
+        return NodeCombination(self.nodes[rows], self.weights[rows])
+
+
+def embedded_points(points: EmbeddedPoints, hexes: np.ndarray) -> NodeCombination:
+    """The embedded points as node combinations (M = 8)."""
+    return NodeCombination(points.node_indices(hexes), points.weights)
+
+
+def differences(a: NodeCombination, b: NodeCombination) -> NodeCombination:
+    """``a - b`` row by row (M = M_a + M_b)."""
+    if len(a) != len(b):
+        raise ValueError(f"cannot subtract {len(b)} points from {len(a)} points")
+    return NodeCombination(
+        np.concatenate([a.nodes, b.nodes], axis=1),
+        np.concatenate([a.weights, -b.weights], axis=1),
+    )
+
+
+def scatter(
+    combo: NodeCombination, f: np.ndarray, k: np.ndarray, node_count: int
+) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Nodal force (N, 3) and stiffness ``-dF/dx`` (3N, 3N) csr of generalised forces ``f``
+    (P, 3) with stiffness blocks ``k`` (P, 3, 3) acting on ``combo``."""
+    n3 = 3 * node_count
+    force = np.zeros((node_count, 3))
+    if len(combo) == 0:
+        return force, sp.csr_matrix((n3, n3))
+    w, n = combo.weights, combo.nodes
+    np.add.at(force, n.ravel(), (w[:, :, None] * f[:, None, :]).reshape(-1, 3))
+    ww = w[:, :, None] * w[:, None, :]  # (P, M, M)
+    vals = ww[:, :, :, None, None] * k[:, None, None, :, :]  # (P, M, M, 3, 3)
+    d = np.arange(3)
+    rows = 3 * n[:, :, None, None, None] + d[None, None, None, :, None]
+    cols = 3 * n[:, None, :, None, None] + d[None, None, None, None, :]
+    rows = np.broadcast_to(rows, vals.shape).ravel()
+    cols = np.broadcast_to(cols, vals.shape).ravel()
+    stiffness = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(n3, n3)).tocsr()
+    return force, stiffness

@@ -1,0 +1,170 @@
+"""Suture force terms: targets on the virtual plane, point forces, wall contact and knots
+(forces, exact tangents by finite differences, balance)."""
+
+import numpy as np
+import pytest
+
+from sim.hexmesh import EmbeddedPoints, trilinear_weights
+from sim.suture.collision import WallContact
+from sim.suture.embedded import NodeCombination, differences, embedded_points
+from sim.suture.forces import PointForces
+from sim.suture.knots import Knots, closest_pairs
+from sim.suture.targets import WoundError, ring_targets, suture_plane
+
+MM = 1e-3
+
+
+def _grid(n=3, h=2 * MM):
+    """A small block of n^3 hexes: (nodes (N, 3), hexes (E, 8))."""
+    ijk = np.indices((n + 1,) * 3).reshape(3, -1).T
+    nodes = ijk * h
+    index = lambda i, j, k: (i * (n + 1) + j) * (n + 1) + k  # noqa: E731
+    corners = [
+        (0, 0, 0),
+        (1, 0, 0),
+        (1, 1, 0),
+        (0, 1, 0),
+        (0, 0, 1),
+        (1, 0, 1),
+        (1, 1, 1),
+        (0, 1, 1),
+    ]
+    hexes = [
+        [index(i + a, j + b, k + c) for a, b, c in corners]
+        for i in range(n)
+        for j in range(n)
+        for k in range(n)
+    ]
+    return nodes.astype(float), np.array(hexes)
+
+
+def _embedded(rng, hexes, count):
+    element = rng.integers(0, len(hexes), count)
+    return EmbeddedPoints(element, trilinear_weights(rng.random((count, 3))))
+
+
+def _fd_check(term, x, rng, step=1e-8):
+    f, K = term(x)
+    dx = rng.standard_normal(x.shape) * step
+    fp, _ = term(x + dx)
+    fm, _ = term(x - dx)
+    df = (fp - fm) / 2
+    np.testing.assert_allclose(
+        -(K @ dx.ravel()), df.ravel(), rtol=1e-5, atol=1e-6 * np.abs(df).max()
+    )
+    return f, K
+
+
+def test_point_forces_law_and_tangent():
+    rng = np.random.default_rng(0)
+    nodes, hexes = _grid()
+    pts = embedded_points(_embedded(rng, hexes, 5), hexes)
+    q = pts.values(nodes)
+    d = np.array([1e-4, 0.1, 1.0, 3.0, 30.0]) * MM
+    u = rng.standard_normal((5, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    term = PointForces(pts, q + d[:, None] * u, magnitude=0.2, decay=1 * MM, node_count=len(nodes))
+    _, fvec = term.point_forces(nodes)
+    np.testing.assert_allclose(np.linalg.norm(fvec, axis=1), 0.2 * (1 - np.exp(-d / MM)), rtol=1e-9)
+    np.testing.assert_allclose(np.einsum("pd,pd->p", fvec, u), np.linalg.norm(fvec, axis=1))
+    f, K = _fd_check(term, nodes, rng)
+    # nodal forces carry the total point force; the tangent is symmetric
+    np.testing.assert_allclose(f.sum(axis=0), fvec.sum(axis=0), rtol=1e-12)
+    np.testing.assert_allclose((K - K.T).toarray(), 0, atol=1e-12 * abs(K).max())
+    with pytest.raises(ValueError, match="decay"):
+        PointForces(pts, q, magnitude=1.0, decay=0.0, node_count=len(nodes))
+
+
+def test_knots_are_balanced_linear_springs():
+    rng = np.random.default_rng(1)
+    nodes, hexes = _grid()
+    a = embedded_points(_embedded(rng, hexes, 4), hexes)
+    b = embedded_points(_embedded(rng, hexes, 4), hexes)
+    knots = Knots(a, b, stiffness=50.0, node_count=len(nodes))
+    x = nodes + rng.standard_normal(nodes.shape) * 0.1 * MM
+    f, K = _fd_check(knots, x, rng)
+    np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-14)
+    energy = 0.5 * 50.0 * np.sum(knots.lengths(x) ** 2)
+    np.testing.assert_allclose(0.5 * x.ravel() @ (K @ x.ravel()), energy, rtol=1e-9)
+    pairs = closest_pairs(np.array([[0, 0, 0], [1, 0, 0.0]]), np.array([[0, 0.1, 0], [5, 0, 0.0]]))
+    np.testing.assert_array_equal(pairs, [[0, 0], [1, 0], [1, 1]])
+
+
+def _facing_plates(gap):
+    """Two square plates of 5 x 5 vertices facing each other across z; returns a contact term
+    on identity embeddings (each vertex its own node) and the positions."""
+    g = np.stack(np.meshgrid(np.arange(5), np.arange(5), indexing="ij"), -1).reshape(-1, 2) * MM
+    lower = np.column_stack([g, np.zeros(25)])
+    upper = np.column_stack([g, np.full(25, gap)])
+    quads = np.array(
+        [
+            [i * 5 + j, (i + 1) * 5 + j, (i + 1) * 5 + j + 1, i * 5 + j + 1]
+            for i in range(4)
+            for j in range(4)
+        ]
+    )
+    tri_lower = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])  # normal +z
+    tri_upper = tri_lower[:, ::-1] + 25  # normal -z
+    x = np.concatenate([lower, upper])
+    ident = NodeCombination(np.arange(50)[:, None], np.ones((50, 1)))
+    term = WallContact(
+        ident,
+        np.concatenate([tri_lower, tri_upper]),
+        np.arange(25),
+        np.arange(25, 50),
+        stiffness=100.0,
+        thickness=0.1 * MM,
+        reach=3 * MM,
+        node_count=50,
+    )
+    return term, x
+
+
+def test_wall_contact_pushes_walls_apart_and_balances():
+    term, x = _facing_plates(gap=1 * MM)
+    f, _ = term(x)
+    np.testing.assert_allclose(f, 0)  # apart: no contact
+    term, x = _facing_plates(gap=-0.2 * MM)  # interpenetrating by 0.2 mm
+    f, K = term(x)
+    np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-14)
+    # every vertex is pushed back along its own side: lower down, upper up, by k (t - phi)
+    # from both pairing directions
+    np.testing.assert_allclose(f[:25, 2], -2 * 100.0 * 0.3 * MM, rtol=1e-9)
+    np.testing.assert_allclose(f[25:, 2], 2 * 100.0 * 0.3 * MM, rtol=1e-9)
+    # tangent along the normal direction (normals unchanged by a rigid z shift of one plate)
+    dx = np.zeros_like(x)
+    dx[25:, 2] = 1e-6 * MM
+    f2, _ = term(x + dx)
+    np.testing.assert_allclose(f2 - f, -(K @ dx.ravel()).reshape(-1, 3), atol=1e-15)
+
+
+def test_ring_targets_meet_on_the_plane():
+    t = np.linspace(0, 2 * np.pi, 30, endpoint=False)
+    # an asymmetric ring: side y > 0 bulges further than y < 0
+    ring = np.stack([10 * np.cos(t), np.where(t < np.pi, 4, 2) * np.sin(t), 0.5 * np.cos(t)], 1)
+    ring = ring * MM
+    plane = suture_plane(np.array([[-10, 0, 0], [10, 0, 0]]) * MM, np.array([0, 0, 1.0]))
+    rt = ring_targets(ring, plane)
+    c = plane.coordinates(rt.targets)
+    np.testing.assert_allclose(c[:, 2], 0, atol=1e-15)  # on the plane
+    assert set(rt.side[rt.side != 0]) == {-1, 1} and (rt.side == 0).sum() == 2
+    np.testing.assert_array_equal(rt.side[rt.side != 0], -np.sign(ring[rt.side != 0, 1]))
+    # both sides share targets at the same arc fraction (interpolated), along-line coordinate is
+    # the arc fraction mapped onto the closure segment
+    a = rt.side == 1
+    b = rt.side == -1
+    np.testing.assert_allclose(c[:, 0], -10 * MM + 20 * MM * rt.s, rtol=1e-12, atol=1e-15)
+    interp_b = np.interp(rt.s[a], np.sort(rt.s[b]), c[b, 1][np.argsort(rt.s[b])])
+    np.testing.assert_allclose(c[a, 1], interp_b, atol=0.05 * MM)
+    with pytest.raises(WoundError, match="zero length"):
+        suture_plane(np.zeros((2, 3)), np.array([0, 0, 1.0]))
+
+
+def test_differences_reproduce_point_differences():
+    rng = np.random.default_rng(2)
+    nodes, hexes = _grid()
+    ea, eb = _embedded(rng, hexes, 3), _embedded(rng, hexes, 3)
+    d = differences(embedded_points(ea, hexes), embedded_points(eb, hexes))
+    np.testing.assert_allclose(
+        d.values(nodes), ea.positions(hexes, nodes) - eb.positions(hexes, nodes)
+    )
