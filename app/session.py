@@ -1,0 +1,682 @@
+"""Planning sessions: the only place where glossplan keeps mutable state.
+
+A :class:`Session` holds one plan: the completed steps, in the order of
+:func:`app.steps.registry` (pre-op model, delineation, resection volume, resection, ...), each
+with its recorded inputs and a small JSON summary of its result. Both the HTTP API
+(:mod:`app.api`) and the viser UI call this module in-process; neither keeps plan state of its
+own.
+
+Python API (all methods are thread-safe)::
+
+    store = Store(data_dir)                       # app.store
+    manager = SessionManager(store)
+    session_id, token = manager.create()
+    session = manager.get(session_id, token)      # NotFound for an unknown id or wrong token
+
+    job = session.run_step("preop", {"element_volume_mm3": 141})
+    # light steps (StepSpec.heavy False) wait for the result; heavy ones return at once with a
+    # queued Job: job.wait(), job.status, job.to_dict(), or events (below). wait=True/False
+    # overrides.
+    session.state()          # dict: steps done, step_reached, next_step, busy, jobs
+    session.undo()           # drop the last step -> state
+    session.plan()           # the plan as a case file (dict, cases/schema.json)
+    job = session.replay(case)   # replace the plan by a case's steps (atomic; a Job)
+    session.cancel(job_id)   # cooperative: the task stops at its next progress report
+    session.value("preop")   # the step's value (recomputed from the inputs if not cached)
+    session.export("preop", "surface", "stl")  -> (bytes, media type)
+    session.results(), session.results_csv()
+    unsubscribe = session.subscribe(callback)  # callback(event: dict) on the worker thread
+
+Events: ``{"type": "job", "job": {...}}`` on every status or progress change,
+``{"type": "frame", "job_id": ..., "frame": {...}}`` for streamed frames, and
+``{"type": "plan", "state": {...}}`` after a step is added, undone or replayed. Callbacks run on
+the emitting thread (usually the session worker): they must be quick (enqueue, don't compute)
+and must not block.
+
+Rules: a plan is a prefix of the step order; a step runs only as the next one (else
+:class:`Conflict` ``step_out_of_order``); while a step or replay job is queued or running the
+plan is busy (:class:`Conflict` ``busy`` for run_step, undo and replay); bad inputs raise
+:class:`InvalidInput` and change nothing. All computation of one session happens on its
+:class:`app.worker.SessionWorker` thread. Step values (meshes) are not stored: they are cached
+in memory and recomputed from the recorded inputs when missing (after a restart), which the
+steps guarantee is deterministic.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import hmac
+import io
+import json
+import logging
+import os
+import re
+import secrets
+import tempfile
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+
+from app.steps import registry
+from app.steps.spec import StepSpec
+from app.store import JobRecord, StepRecord, Store
+from app.worker import Job, Progress, SessionWorker
+
+log = logging.getLogger(__name__)
+
+ID_PATTERN = r"[A-Za-z0-9_-]{16}"
+"""Session and job ids: 16 URL-safe characters (``secrets.token_urlsafe(12)``)."""
+ID_RE = re.compile(ID_PATTERN)
+TOKEN_RE = re.compile(r"[A-Za-z0-9_-]{16,128}")
+CASE_SCHEMA_PATH = Path(__file__).resolve().parents[1] / "cases" / "schema.json"
+CASE_FORMAT = "glossplan-case"
+CASE_VERSION = 1
+MESH_MEDIA_TYPES = {
+    "stl": "model/stl",
+    "ply": "application/ply",
+    "obj": "model/obj",
+    "vtu": "application/xml",
+}
+MM = 1e-3
+
+
+class SessionError(Exception):
+    """A request that cannot be honoured; nothing was changed. ``status`` is the HTTP status
+    the API answers with, ``code`` a stable machine-readable name."""
+
+    status = 400
+    code = "bad_request"
+
+    def __init__(self, message: str, code: str | None = None):
+        super().__init__(message)
+        self.message = message
+        if code is not None:
+            self.code = code
+
+
+class NotFound(SessionError):
+    status = 404
+    code = "not_found"
+
+
+class Conflict(SessionError):
+    status = 409
+    code = "conflict"
+
+
+class InvalidInput(SessionError):
+    status = 422
+    code = "invalid_input"
+
+
+class JobFailed(SessionError):
+    status = 500
+    code = "internal"
+
+
+def _new_id() -> str:
+    return secrets.token_urlsafe(12)
+
+
+def _digest(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def load_case_schema() -> dict:
+    return json.loads(CASE_SCHEMA_PATH.read_text())
+
+
+def validate_case(case: Any, steps: Sequence[StepSpec], schema: dict) -> list[tuple]:
+    """Check a case file against ``cases/schema.json`` and the step registry; returns
+    ``[(spec, normalized inputs), ...]`` or raises :class:`InvalidInput` naming the problem."""
+    if not isinstance(case, dict):
+        raise InvalidInput("a case file must be a JSON object")
+    error = jsonschema.exceptions.best_match(
+        jsonschema.Draft202012Validator(schema).iter_errors(case)
+    )
+    if error is not None:
+        where = "/".join(str(p) for p in error.absolute_path) or "(case)"
+        raise InvalidInput(f"case file: {where}: {error.message}")
+    out = []
+    for i, item in enumerate(case["steps"]):
+        if i >= len(steps):
+            raise InvalidInput(
+                f"case file: steps/{i}: the plan has only {len(steps)} steps "
+                f"({', '.join(s.name for s in steps)})"
+            )
+        if item["step"] != steps[i].name:
+            known = ", ".join(s.name for s in steps)
+            raise InvalidInput(
+                f"case file: steps/{i}: expected step '{steps[i].name}', got "
+                f"'{item['step']}' (the plan's steps, in order: {known})"
+            )
+        try:
+            out.append((steps[i], steps[i].normalize(item.get("inputs", {}))))
+        except ValueError as exc:
+            raise InvalidInput(f"case file: steps/{i}: {exc}") from None
+    return out
+
+
+class _SubProgress:
+    """Maps a task part's progress [0, 1] onto [lo, hi] of the job's progress."""
+
+    def __init__(self, progress: Progress, lo: float, hi: float, prefix: str):
+        self._p, self._lo, self._hi, self._prefix = progress, lo, hi, prefix
+
+    def check(self) -> None:
+        self._p.check()
+
+    def __call__(self, fraction: float, message: str = "", frame: dict | None = None) -> None:
+        text = f"{self._prefix}: {message}" if message else self._prefix
+        self._p(self._lo + (self._hi - self._lo) * float(fraction), text, frame)
+
+
+class SessionManager:
+    """Creates and finds sessions of one :class:`app.store.Store`.
+
+    ``steps``: the step registry (default :func:`app.steps.registry`); ``max_parallel``:
+    how many sessions may compute at once (default: CPU count); ``idle_timeout``: seconds
+    before an idle session worker thread ends.
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        steps: Sequence[StepSpec] | None = None,
+        max_parallel: int | None = None,
+        idle_timeout: float = 30.0,
+    ):
+        self.store = store
+        self.steps = tuple(registry() if steps is None else steps)
+        self.case_schema = load_case_schema()
+        self._slots = threading.Semaphore(max_parallel or os.cpu_count() or 1)
+        self._idle_timeout = idle_timeout
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+
+    def create(self) -> tuple[str, str]:
+        """A new empty session: ``(session_id, token)``. Keep the token: it is the only way
+        to reach the session and is not stored (only its hash is)."""
+        session_id, token = _new_id(), secrets.token_urlsafe(32)
+        self.store.create_session(session_id, _digest(token))
+        return session_id, token
+
+    def get(self, session_id: str, token: str) -> Session:
+        """The session, if ``token`` is its token; :class:`NotFound` otherwise (an unknown id
+        and a wrong token are indistinguishable)."""
+        not_found = NotFound(f"no session '{session_id}' for this token")
+        if not isinstance(session_id, str) or not ID_RE.fullmatch(session_id):
+            raise not_found
+        if not isinstance(token, str) or not TOKEN_RE.fullmatch(token):
+            raise not_found
+        stored = self.store.token_sha256(session_id)
+        if stored is None or not hmac.compare_digest(stored, _digest(token)):
+            raise not_found
+        with self._lock:
+            session = self._sessions.get(session_id)
+            if session is None:
+                session = Session(self, session_id)
+                self._sessions[session_id] = session
+            return session
+
+    def close(self, timeout: float | None = 5.0) -> None:
+        """Stop every session worker (running jobs finish their current step or are left
+        running in the store, to be reported interrupted on the next start)."""
+        with self._lock:
+            sessions = list(self._sessions.values())
+        for s in sessions:
+            s._close(timeout)
+
+
+class Session:
+    """One plan and its jobs. Get it from :meth:`SessionManager.get`; see the module
+    docstring for the API."""
+
+    def __init__(self, manager: SessionManager, session_id: str):
+        self.id = session_id
+        self._store = manager.store
+        self._steps = manager.steps
+        self._spec_by_name = {s.name: s for s in self._steps}
+        self._case_schema = manager.case_schema
+        self._lock = threading.RLock()
+        self._records: list[StepRecord] = self._store.steps(session_id)
+        self._values: list[Any] = []
+        self._revision = 0
+        self._active: Job | None = None
+        self._jobs: dict[str, Job] = {}
+        self._subscribers: list[Callable[[dict], None]] = []
+        self._worker = SessionWorker(
+            session_id,
+            self._persist_job,
+            self._job_finished,
+            self._emit,
+            manager._slots,
+            manager._idle_timeout,
+        )
+
+    # reading
+
+    def state(self) -> dict:
+        """``session_id``, ``steps`` (done, with inputs and summaries), ``step_reached``
+        (the last done step or None), ``next_step`` (or None when complete), ``plan_steps``
+        (the full order), ``busy``, ``active_job`` and ``last_job`` (job dicts or None; a job
+        whose process died reads ``interrupted``)."""
+        with self._lock:
+            records = list(self._records)
+            active = self._active.to_dict() if self._active else None
+        jobs = self.jobs()
+        return {
+            "session_id": self.id,
+            "steps": [_record_dict(r) for r in records],
+            "step_reached": records[-1].name if records else None,
+            "next_step": self._steps[len(records)].name
+            if len(records) < len(self._steps)
+            else None,
+            "plan_steps": [s.name for s in self._steps],
+            "busy": active is not None,
+            "active_job": active,
+            "last_job": jobs[-1] if jobs else None,
+        }
+
+    def plan(self) -> dict:
+        """The plan as a case file (see cases/README.md)."""
+        with self._lock:
+            records = list(self._records)
+        return {
+            "format": CASE_FORMAT,
+            "version": CASE_VERSION,
+            "steps": [{"step": r.name, "inputs": r.inputs} for r in records],
+        }
+
+    def jobs(self) -> list[dict]:
+        """Every job of this session, oldest first (this process's live view where there
+        is one, else the stored record)."""
+        with self._lock:
+            live = dict(self._jobs)
+        out = []
+        for rec in self._store.jobs(self.id):
+            job = live.get(rec.id)
+            out.append(job.to_dict() if job else _job_record_dict(rec))
+        return out
+
+    def job(self, job_id: str) -> dict:
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is not None:
+            return job.to_dict()
+        for rec in self._store.jobs(self.id):
+            if rec.id == job_id:
+                return _job_record_dict(rec)
+        raise NotFound(f"no job '{job_id}' in this session")
+
+    def live_job(self, job_id: str) -> Job | None:
+        """The in-process :class:`Job` (for waiting on it), or None for a job of an earlier
+        process or of another session."""
+        with self._lock:
+            return self._jobs.get(job_id)
+
+    # changing the plan
+
+    def run_step(self, name: str, inputs: Any = None, wait: bool | None = None) -> Job:
+        """Run plan step ``name`` with ``inputs`` (a dict, millimetres; missing optional
+        fields take their defaults) as the next step. Waits for the result if ``wait`` (default:
+        for light steps); a waited job that failed raises :class:`InvalidInput` (bad inputs
+        found by the computation) or :class:`JobFailed`. Raises :class:`NotFound` for an
+        unknown step, :class:`Conflict` when out of order or busy, :class:`InvalidInput` for
+        inputs that break the step's schema."""
+        spec = self._spec_by_name.get(name)
+        if spec is None:
+            raise NotFound(f"no plan step '{name}'; the steps are: {', '.join(self._spec_by_name)}")
+        try:
+            normalized = spec.normalize({} if inputs is None else inputs)
+        except ValueError as exc:
+            raise InvalidInput(str(exc)) from None
+        with self._lock:
+            self._check_idle()
+            index = len(self._records)
+            self._check_order(name, index)
+            job = self._new_job("step", name, normalized)
+            revision = self._revision
+            done = list(self._records)
+
+        def task(progress: Progress) -> None:
+            values = self._ensure_values(
+                index, revision, _SubProgress(progress, 0, 0.5, "restoring")
+            )
+            previous = {r.name: v for r, v in zip(done, values, strict=True)}
+            value = spec.compute(normalized, previous, _SubProgress(progress, 0.5, 1.0, name))
+            record = StepRecord(name, normalized, spec.summarize(value))
+
+            def commit() -> None:
+                self._store.commit_step(self.id, index, record, job.id)
+                with self._lock:
+                    self._records.append(record)
+                    self._values = values + [value]
+                    self._revision += 1
+
+            job.finish_done(commit)
+
+        self._submit(job, task)
+        if (not spec.heavy) if wait is None else wait:
+            self._wait_or_raise(job)
+        return job
+
+    def undo(self) -> dict:
+        """Remove the last step; returns the new state. :class:`Conflict`
+        ``nothing_to_undo`` on an empty plan, ``busy`` while a job changes the plan."""
+        with self._lock:
+            self._check_idle()
+            if not self._records:
+                raise Conflict("nothing to undo: the plan is empty", "nothing_to_undo")
+            self._store.delete_step(self.id, len(self._records) - 1)
+            self._records.pop()
+            del self._values[len(self._records) :]
+            self._revision += 1
+        state = self.state()
+        self._emit({"type": "plan", "state": state})
+        return state
+
+    def replay(self, case: Any, wait: bool = False) -> Job:
+        """Replace the plan by the steps of ``case`` (a case-file dict), recomputing them in
+        order; atomic: if any step fails, the plan stays as it was. Steps equal to the
+        current plan's (same name and inputs) reuse their cached values."""
+        planned = validate_case(case, self._steps, self._case_schema)
+        with self._lock:
+            self._check_idle()
+            job = self._new_job("replay", None, case)
+            revision = self._revision
+
+        def task(progress: Progress) -> None:
+            with self._lock:
+                current = list(self._records)
+            keep = 0
+            while (
+                keep < min(len(current), len(planned))
+                and current[keep].name == planned[keep][0].name
+                and current[keep].inputs == planned[keep][1]
+            ):
+                keep += 1
+            n = max(len(planned), 1)
+            values = self._ensure_values(
+                keep, revision, _SubProgress(progress, 0, keep / n, "restoring")
+            )
+            records = [StepRecord(r.name, r.inputs, r.summary) for r in current[:keep]]
+            for i in range(keep, len(planned)):
+                spec, inputs = planned[i]
+                previous = {r.name: v for r, v in zip(records, values, strict=True)}
+                part = _SubProgress(progress, i / n, (i + 1) / n, spec.name)
+                value = spec.compute(inputs, previous, part)
+                records.append(StepRecord(spec.name, inputs, spec.summarize(value)))
+                values.append(value)
+
+            def commit() -> None:
+                self._store.replace_plan(self.id, records, job.id)
+                with self._lock:
+                    self._records = records
+                    self._values = values
+                    self._revision += 1
+
+            job.finish_done(commit)
+
+        self._submit(job, task)
+        if wait:
+            self._wait_or_raise(job)
+        return job
+
+    def cancel(self, job_id: str) -> dict:
+        """Ask a job to stop; returns its dict. :class:`Conflict` ``job_finished`` if it
+        already finished, :class:`NotFound` if it is not a live job of this session."""
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is None:
+            self.job(job_id)  # NotFound unless it is a finished job of an earlier process
+            raise Conflict(f"job '{job_id}' already finished", "job_finished")
+        if not job.request_cancel():
+            raise Conflict(f"job '{job_id}' already finished ({job.status})", "job_finished")
+        return job.to_dict()
+
+    # values, exports and results
+
+    def value(self, name: str) -> Any:
+        """The value of a done step, recomputed on the session worker if not cached."""
+        with self._lock:
+            index = next((i for i, r in enumerate(self._records) if r.name == name), None)
+            if index is None:
+                raise NotFound(f"step '{name}' is not done in this session")
+            if index < len(self._values):
+                return self._values[index]
+            job = Job(id=_new_id(), kind="restore", step=name, inputs={})
+            self._jobs[job.id] = job
+            revision = self._revision
+        result: list[Any] = []
+
+        def task(progress: Progress) -> None:
+            values = self._ensure_values(index + 1, revision, progress)
+            job.finish_done(lambda: result.append(values[index]))
+
+        self._submit(job, task)
+        self._wait_or_raise(job)
+        return result[0]
+
+    def exports(self) -> list[dict]:
+        """The downloadable meshes of the done steps: ``step, artifact, formats,
+        description``."""
+        with self._lock:
+            names = [r.name for r in self._records]
+        return [
+            {
+                "step": n,
+                "artifact": a.name,
+                "formats": list(a.formats),
+                "description": a.description,
+            }
+            for n in names
+            for a in self._spec_by_name[n].artifacts
+        ]
+
+    def export(self, step: str, artifact: str, fmt: str) -> tuple[bytes, str]:
+        """One mesh file (coordinates in millimetres): ``(data, media type)``."""
+        spec = self._spec_by_name.get(step)
+        art = spec.artifact(artifact) if spec else None
+        if art is None:
+            raise NotFound(f"no export '{artifact}' of step '{step}'")
+        if fmt not in art.formats:
+            raise NotFound(
+                f"export '{step}/{artifact}' comes as {', '.join(art.formats)}, not '{fmt}'"
+            )
+        mesh = art.build(self.value(step))
+        return _mesh_file(mesh, fmt, self._store.scratch_dir), MESH_MEDIA_TYPES[fmt]
+
+    def results(self) -> dict:
+        """Every done step's inputs and result summary (JSON, millimetres)."""
+        with self._lock:
+            records = list(self._records)
+        return {"session_id": self.id, "steps": [_record_dict(r) for r in records]}
+
+    def results_csv(self) -> str:
+        """The results as CSV rows ``step, quantity, value`` (lists flattened as
+        ``name[i]``)."""
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(["step", "quantity", "value"])
+        for step in self.results()["steps"]:
+            for kind in ("inputs", "summary"):
+                for key, value in _flatten(step[kind]):
+                    writer.writerow([step["step"], f"{kind}.{key}", value])
+        return out.getvalue()
+
+    # events
+
+    def subscribe(self, callback: Callable[[dict], None]) -> Callable[[], None]:
+        """Call ``callback(event)`` for every event of this session; returns the function that
+        unsubscribes."""
+        with self._lock:
+            self._subscribers.append(callback)
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if callback in self._subscribers:
+                    self._subscribers.remove(callback)
+
+        return unsubscribe
+
+    # internals
+
+    def _emit(self, event: dict) -> None:
+        with self._lock:
+            subscribers = list(self._subscribers)
+        for callback in subscribers:
+            try:
+                callback(event)
+            except Exception:  # noqa: BLE001 -- one bad subscriber must not stop the others
+                log.exception("event subscriber failed")
+        job = event.get("job") if event["type"] == "job" else None
+        if job and job["status"] == "done" and job["kind"] != "restore":
+            self._emit({"type": "plan", "state": self.state()})
+
+    def _check_idle(self) -> None:
+        if self._active is not None:
+            raise Conflict(
+                f"the session is busy with job '{self._active.id}' ({self._active.kind}"
+                f"{' ' + self._active.step if self._active.step else ''}); wait for it or "
+                "cancel it",
+                "busy",
+            )
+
+    def _check_order(self, name: str, index: int) -> None:
+        done = [r.name for r in self._records]
+        if name in done:
+            raise Conflict(
+                f"step '{name}' is already done; undo back to it to change it",
+                "step_out_of_order",
+            )
+        expected = self._steps[index].name
+        if name != expected:
+            raise Conflict(
+                f"step '{name}' cannot run yet: the next step is '{expected}'",
+                "step_out_of_order",
+            )
+
+    def _new_job(self, kind: str, step: str | None, inputs: dict) -> Job:
+        """A persisted job that changes the plan (caller holds the lock)."""
+        job = Job(id=_new_id(), kind=kind, step=step, inputs=inputs)
+        self._store.add_job(
+            JobRecord(
+                job.id,
+                self.id,
+                kind,
+                step,
+                inputs,
+                job.status,
+                job.message,
+                None,
+                job.created,
+                job.updated,
+            )
+        )
+        self._jobs[job.id] = job
+        self._active = job
+        return job
+
+    def _submit(self, job: Job, task) -> None:
+        try:
+            self._worker.submit(job, task)
+        except RuntimeError as exc:
+            self._persist_job(job)
+            with self._lock:
+                if self._active is job:
+                    self._active = None
+            raise Conflict(str(exc), "closed") from None
+
+    def _wait_or_raise(self, job: Job) -> None:
+        job.wait()
+        if job.status == "failed":
+            error = job.error or "failed"
+            if job.error_code == "invalid_input":
+                raise InvalidInput(error)
+            raise JobFailed(error)
+
+    def _ensure_values(self, n: int, revision: int, progress) -> list[Any]:
+        """Values of the first ``n`` steps, computing the uncached ones (worker thread
+        only); the cache is updated only if the plan did not change meanwhile."""
+        with self._lock:
+            records = list(self._records[:n])
+            values = list(self._values[:n])
+        if len(records) < n:
+            raise ValueError("the plan changed while its values were being restored; retry")
+        missing = n - len(values)
+        for k, i in enumerate(range(len(values), n)):
+            spec = self._spec_by_name[records[i].name]
+            previous = {r.name: v for r, v in zip(records[:i], values, strict=True)}
+            part = _SubProgress(progress, k / missing, (k + 1) / missing, records[i].name)
+            values.append(spec.compute(records[i].inputs, previous, part))
+        with self._lock:
+            if self._revision == revision and len(self._values) < n:
+                self._values = list(values)
+        return values
+
+    def _persist_job(self, job: Job) -> None:
+        if job.kind != "restore":
+            self._store.update_job(job.id, job.status, job.message, job.error)
+
+    def _job_finished(self, job: Job) -> None:
+        with self._lock:
+            if self._active is job:
+                self._active = None
+            if job.kind == "restore":
+                self._jobs.pop(job.id, None)
+
+    def _close(self, timeout: float | None) -> None:
+        self._worker.close(timeout)
+
+
+def _record_dict(r: StepRecord) -> dict:
+    return {"step": r.name, "inputs": r.inputs, "summary": r.summary}
+
+
+def _job_record_dict(rec: JobRecord) -> dict:
+    return {
+        "job_id": rec.id,
+        "kind": rec.kind,
+        "step": rec.step,
+        "status": rec.status,
+        "progress": 1.0 if rec.status == "done" else 0.0,
+        "message": rec.message,
+        "error": rec.error,
+        "created": rec.created,
+        "updated": rec.updated,
+    }
+
+
+def _flatten(value: Any, prefix: str = ""):
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _flatten(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _flatten(v, f"{prefix}[{i}]")
+    else:
+        yield prefix, value
+
+
+def _mesh_file(mesh: Any, fmt: str, scratch_dir: Path) -> bytes:
+    """Bytes of a mesh file in millimetres: trimesh for STL/PLY/OBJ, meshio for VTU (which
+    can only write to a named file: a temporary one in the data dir's scratch folder)."""
+    if fmt == "vtu":
+        import meshio
+
+        scaled = meshio.Mesh(
+            mesh.points / MM, mesh.cells, point_data=mesh.point_data, cell_data=mesh.cell_data
+        )
+        with tempfile.TemporaryDirectory(dir=scratch_dir) as tmp:
+            path = Path(tmp) / "mesh.vtu"
+            meshio.write(path, scaled, file_format="vtu")
+            return path.read_bytes()
+    scaled = mesh.copy()
+    scaled.apply_scale(1.0 / MM)
+    data = scaled.export(file_type=fmt)
+    return data.encode() if isinstance(data, str) else data

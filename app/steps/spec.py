@@ -1,0 +1,88 @@
+"""What a plan step is: :class:`StepSpec` (its name, input schema, computation, summary and
+downloadable artifacts), and the validation of step inputs against the schema.
+
+A step's ``compute(inputs, previous, progress)`` is a pure function of its recorded inputs
+(JSON values, millimetres, defaults filled in) and of the values of the steps before it
+(``previous``: step name -> value, in plan order); it returns the step's value (typically a
+frozen dataclass of meshes, SI units) and may call ``progress(fraction, message, frame=None)``
+(see :mod:`app.worker`). It must be deterministic: values are not stored, they are recomputed
+from the recorded inputs after a restart. Invalid inputs raise ``ValueError`` with a message
+that names the problem. ``summarize(value)`` gives the small JSON result that is stored with
+the step and reported in the state (millimetres, keys with unit suffixes).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import jsonschema
+
+SURFACE_FORMATS = ("stl", "ply", "obj")
+VOLUME_FORMATS = ("vtu",)
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """A downloadable mesh of a step's value.
+
+    ``kind`` ``"surface"``: ``build(value)`` returns a ``trimesh.Trimesh`` (m), offered as
+    STL, PLY and OBJ; ``"volume"``: a ``meshio.Mesh`` (m), offered as VTU. Files are written in
+    millimetres."""
+
+    name: str
+    kind: str
+    description: str
+    build: Callable[[Any], Any]
+
+    @property
+    def formats(self) -> tuple[str, ...]:
+        return SURFACE_FORMATS if self.kind == "surface" else VOLUME_FORMATS
+
+
+@dataclass(frozen=True)
+class StepSpec:
+    name: str
+    title: str
+    heavy: bool
+    input_schema: dict
+    compute: Callable[[dict, Mapping[str, Any], Callable], Any]
+    summarize: Callable[[Any], dict]
+    artifacts: tuple[Artifact, ...] = ()
+
+    def artifact(self, name: str) -> Artifact | None:
+        return next((a for a in self.artifacts if a.name == name), None)
+
+    def normalize(self, inputs: Any) -> dict:
+        """Validated inputs with defaults filled in; raises ``ValueError`` naming the first
+        problem (wrong type, missing field, out of range, unknown field)."""
+        if not isinstance(inputs, dict):
+            raise ValueError(
+                f"inputs of step '{self.name}' must be a JSON object, got {_json_type(inputs)}"
+            )
+        validator = jsonschema.Draft202012Validator(self.input_schema)
+        error = jsonschema.exceptions.best_match(validator.iter_errors(inputs))
+        if error is not None:
+            where = "/".join(str(p) for p in error.absolute_path) or "(inputs)"
+            raise ValueError(f"inputs of step '{self.name}': {where}: {error.message}")
+        out = copy.deepcopy(inputs)
+        for key, prop in self.input_schema.get("properties", {}).items():
+            if key not in out and "default" in prop:
+                out[key] = copy.deepcopy(prop["default"])
+        return out
+
+
+def _json_type(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    return type(value).__name__

@@ -1,0 +1,298 @@
+"""SQLite persistence of sessions, their plans and their jobs, under one data directory.
+
+Layout of a data directory (nothing else is ever written there, and no file name comes from a
+request)::
+
+    DATA_DIR/glossplan.sqlite3      the database (WAL journal: -wal and -shm files beside it)
+    DATA_DIR/server.lock            held (flock) by the one process that uses the directory
+    DATA_DIR/scratch/               temporary files of exporters that can only write files
+
+Tables:
+
+- ``sessions(id, token_sha256, created)``: the token itself is never stored, only its SHA-256.
+- ``steps(session_id, idx, name, inputs, summary, job_id, created)``: the plan, one row per
+  completed step; ``inputs`` and ``summary`` are JSON (millimetres, as in case files).
+- ``jobs(id, session_id, kind, step, inputs, status, message, error, created, updated)``.
+
+Durability: a step row is inserted in the same transaction that marks its job ``done``, with
+``synchronous=FULL``, so a step is either saved and done or absent. Opening a store marks every
+job still ``queued`` or ``running`` as ``interrupted``: those are jobs of a process that died
+(the lock file guarantees that no other live process owns them).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import platformdirs
+
+DB_NAME = "glossplan.sqlite3"
+LOCK_NAME = "server.lock"
+SCRATCH_NAME = "scratch"
+LIVE_JOB_STATUSES = ("queued", "running")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS sessions (
+    id TEXT PRIMARY KEY,
+    token_sha256 TEXT NOT NULL,
+    created REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS steps (
+    session_id TEXT NOT NULL REFERENCES sessions(id),
+    idx INTEGER NOT NULL,
+    name TEXT NOT NULL,
+    inputs TEXT NOT NULL,
+    summary TEXT NOT NULL,
+    job_id TEXT,
+    created REAL NOT NULL,
+    PRIMARY KEY (session_id, idx)
+);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id),
+    kind TEXT NOT NULL,
+    step TEXT,
+    inputs TEXT NOT NULL,
+    status TEXT NOT NULL,
+    message TEXT NOT NULL DEFAULT '',
+    error TEXT,
+    created REAL NOT NULL,
+    updated REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS jobs_by_session ON jobs(session_id, created);
+"""
+
+
+class StoreError(RuntimeError):
+    """The data directory cannot be used (locked by another process, not writable)."""
+
+
+def default_data_dir() -> Path:
+    """The user's data directory for glossplan (platformdirs)."""
+    return Path(platformdirs.user_data_dir("glossplan", appauthor=False))
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One completed plan step: its name, its recorded inputs and its result summary (JSON
+    values, millimetres)."""
+
+    name: str
+    inputs: dict
+    summary: dict
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    id: str
+    session_id: str
+    kind: str
+    step: str | None
+    inputs: dict
+    status: str
+    message: str
+    error: str | None
+    created: float
+    updated: float
+
+
+class Store:
+    """The database of one data directory. Thread-safe: one connection behind a lock.
+
+    ``Store(data_dir)`` creates the directory if needed, takes its lock (raises
+    :class:`StoreError` if another process holds it) and marks the jobs of a dead process
+    ``interrupted`` (their count is :attr:`recovered_jobs`).
+    """
+
+    def __init__(self, data_dir: str | os.PathLike | None = None):
+        self.data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
+        try:
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+            self.scratch_dir.mkdir(exist_ok=True)
+            self._lock_file = open(self.data_dir / LOCK_NAME, "a+")  # noqa: SIM115
+        except OSError as exc:
+            raise StoreError(f"cannot use data directory {self.data_dir}: {exc}") from exc
+        try:
+            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock_file.close()
+            raise StoreError(
+                f"data directory {self.data_dir} is in use by another glossplan process"
+            ) from None
+        self._lock = threading.Lock()
+        self._conn = sqlite3.connect(
+            self.data_dir / DB_NAME, check_same_thread=False, isolation_level=None
+        )
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA synchronous=FULL")
+        self._conn.execute("PRAGMA foreign_keys=ON")
+        self._conn.executescript(_SCHEMA)
+        self.recovered_jobs = self._recover()
+
+    @property
+    def scratch_dir(self) -> Path:
+        return self.data_dir / SCRATCH_NAME
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+            self._lock_file.close()
+
+    def _transaction(self):
+        return _Transaction(self._conn)
+
+    def _recover(self) -> int:
+        with self._lock, self._transaction() as c:
+            cur = c.execute(
+                "UPDATE jobs SET status='interrupted', updated=?, "
+                "message='the server stopped before this job finished' "
+                f"WHERE status IN {LIVE_JOB_STATUSES}",
+                (time.time(),),
+            )
+            return cur.rowcount
+
+    # sessions
+
+    def create_session(self, session_id: str, token_sha256: str) -> None:
+        with self._lock, self._transaction() as c:
+            c.execute(
+                "INSERT INTO sessions(id, token_sha256, created) VALUES (?, ?, ?)",
+                (session_id, token_sha256, time.time()),
+            )
+
+    def token_sha256(self, session_id: str) -> str | None:
+        """The stored token digest of a session, or None if there is no such session."""
+        with self._lock:
+            row = self._conn.execute(
+                "SELECT token_sha256 FROM sessions WHERE id=?", (session_id,)
+            ).fetchone()
+        return None if row is None else row[0]
+
+    # plans
+
+    def steps(self, session_id: str) -> list[StepRecord]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT name, inputs, summary FROM steps WHERE session_id=? ORDER BY idx",
+                (session_id,),
+            ).fetchall()
+        return [StepRecord(n, json.loads(i), json.loads(s)) for n, i, s in rows]
+
+    def commit_step(self, session_id: str, index: int, record: StepRecord, job_id: str) -> None:
+        """Save plan step ``index`` and mark its job done, atomically."""
+        now = time.time()
+        with self._lock, self._transaction() as c:
+            c.execute(
+                "INSERT INTO steps(session_id, idx, name, inputs, summary, job_id, created) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    session_id,
+                    index,
+                    record.name,
+                    _dumps(record.inputs),
+                    _dumps(record.summary),
+                    job_id,
+                    now,
+                ),
+            )
+            c.execute("UPDATE jobs SET status='done', updated=? WHERE id=?", (now, job_id))
+
+    def replace_plan(self, session_id: str, records: list[StepRecord], job_id: str) -> None:
+        """Replace the whole plan and mark the replay job done, atomically."""
+        now = time.time()
+        with self._lock, self._transaction() as c:
+            c.execute("DELETE FROM steps WHERE session_id=?", (session_id,))
+            c.executemany(
+                "INSERT INTO steps(session_id, idx, name, inputs, summary, job_id, created) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (session_id, i, r.name, _dumps(r.inputs), _dumps(r.summary), job_id, now)
+                    for i, r in enumerate(records)
+                ],
+            )
+            c.execute("UPDATE jobs SET status='done', updated=? WHERE id=?", (now, job_id))
+
+    def delete_step(self, session_id: str, index: int) -> None:
+        """Remove plan step ``index`` (the last one: undo)."""
+        with self._lock, self._transaction() as c:
+            c.execute("DELETE FROM steps WHERE session_id=? AND idx=?", (session_id, index))
+
+    # jobs
+
+    def add_job(self, job: JobRecord) -> None:
+        with self._lock, self._transaction() as c:
+            c.execute(
+                "INSERT INTO jobs(id, session_id, kind, step, inputs, status, message, error, "
+                "created, updated) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    job.id,
+                    job.session_id,
+                    job.kind,
+                    job.step,
+                    _dumps(job.inputs),
+                    job.status,
+                    job.message,
+                    job.error,
+                    job.created,
+                    job.updated,
+                ),
+            )
+
+    def update_job(self, job_id: str, status: str, message: str, error: str | None) -> None:
+        with self._lock, self._transaction() as c:
+            c.execute(
+                "UPDATE jobs SET status=?, message=?, error=?, updated=? WHERE id=?",
+                (status, message, error, time.time(), job_id),
+            )
+
+    def jobs(self, session_id: str) -> list[JobRecord]:
+        """All jobs of a session, oldest first."""
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT id, session_id, kind, step, inputs, status, message, error, created, "
+                "updated FROM jobs WHERE session_id=? ORDER BY created, rowid",
+                (session_id,),
+            ).fetchall()
+        return [_job_record(r) for r in rows]
+
+
+def _job_record(row) -> JobRecord:
+    return JobRecord(
+        id=row[0],
+        session_id=row[1],
+        kind=row[2],
+        step=row[3],
+        inputs=json.loads(row[4]),
+        status=row[5],
+        message=row[6],
+        error=row[7],
+        created=row[8],
+        updated=row[9],
+    )
+
+
+def _dumps(value) -> str:
+    return json.dumps(value, separators=(",", ":"), allow_nan=False)
+
+
+class _Transaction:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on error) on an autocommit
+    connection."""
+
+    def __init__(self, conn: sqlite3.Connection):
+        self._conn = conn
+
+    def __enter__(self) -> sqlite3.Connection:
+        self._conn.execute("BEGIN IMMEDIATE")
+        return self._conn
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._conn.execute("ROLLBACK" if exc_type else "COMMIT")

@@ -1,0 +1,254 @@
+"""One worker thread per session: runs the session's computations one at a time, off the
+caller's thread, with progress, cooperative cancellation and events.
+
+- :class:`Job`: one unit of work (a plan step, a replay, a restore of cached values). Its
+  ``status`` goes ``queued`` -> ``running`` -> ``done`` | ``failed`` | ``cancelled``;
+  ``interrupted`` is only ever read back from the store (the process died mid-job).
+- :class:`Progress`: handed to the task; ``progress(fraction, message, frame=None)`` reports
+  progress (and optionally a frame: a small JSON-able dict, e.g. deformed vertices during
+  suturing) and raises :class:`Cancelled` once a cancel was requested, so a task stops at its
+  next report. ``progress.check()`` only checks.
+- :class:`SessionWorker`: a FIFO of jobs served by one thread, started on demand and ended
+  after ``idle_timeout`` seconds without work (so idle sessions hold no thread). A shared
+  semaphore bounds how many sessions compute at once.
+
+A task commits its own result: it calls ``job.finish_done(commit)``, which runs ``commit``
+under the job's lock only if no cancel was requested, so a job is cancelled or done, never
+both.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+log = logging.getLogger(__name__)
+
+FINAL_STATUSES = ("done", "failed", "cancelled", "interrupted")
+
+
+class Cancelled(Exception):
+    """Raised inside a task once its job was asked to cancel."""
+
+
+@dataclass
+class Job:
+    """A unit of work of one session. Mutable; read it through :meth:`to_dict`."""
+
+    id: str
+    kind: str  # "step" | "replay" | "restore"
+    step: str | None
+    inputs: dict
+    status: str = "queued"
+    progress: float = 0.0
+    message: str = ""
+    error: str | None = None
+    error_code: str | None = None
+    created: float = field(default_factory=time.time)
+    updated: float = field(default_factory=time.time)
+    cancel_requested: bool = False
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _finished: threading.Event = field(default_factory=threading.Event, repr=False)
+
+    def to_dict(self) -> dict:
+        """JSON view: ``job_id, kind, step, status, progress (0..1), message, error``."""
+        return {
+            "job_id": self.id,
+            "kind": self.kind,
+            "step": self.step,
+            "status": self.status,
+            "progress": self.progress,
+            "message": self.message,
+            "error": self.error,
+            "created": self.created,
+            "updated": self.updated,
+        }
+
+    @property
+    def finished(self) -> bool:
+        return self.status in FINAL_STATUSES
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the job is finished; False on timeout."""
+        return self._finished.wait(timeout)
+
+    def request_cancel(self) -> bool:
+        """Ask the job to stop; False if it already finished."""
+        with self._lock:
+            if self.finished:
+                return False
+            self.cancel_requested = True
+            return True
+
+    def finish_done(self, commit: Callable[[], None]) -> None:
+        """Run ``commit`` and mark the job done, unless a cancel was requested (then raise
+        :class:`Cancelled` and commit nothing)."""
+        with self._lock:
+            if self.cancel_requested:
+                raise Cancelled
+            commit()
+            self.status = "done"
+            self.progress = 1.0
+            self.updated = time.time()
+
+
+class Progress:
+    """Progress reporter handed to a task (see the module docstring)."""
+
+    def __init__(self, job: Job, emit: Callable[[dict], None]):
+        self._job = job
+        self._emit = emit
+
+    def check(self) -> None:
+        if self._job.cancel_requested:
+            raise Cancelled
+
+    def __call__(self, fraction: float, message: str = "", frame: dict | None = None) -> None:
+        self.check()
+        job = self._job
+        job.progress = min(max(float(fraction), 0.0), 1.0)
+        job.message = message
+        job.updated = time.time()
+        self._emit({"type": "job", "job": job.to_dict()})
+        if frame is not None:
+            self._emit({"type": "frame", "job_id": job.id, "frame": frame})
+
+
+Task = Callable[[Progress], None]
+
+
+class SessionWorker:
+    """Runs one session's jobs in order on its own thread.
+
+    ``persist(job)`` saves a job's status change (not called for ``done``: the task's commit
+    does that atomically with its result); ``finished(job)`` is called once a job reached its
+    final status, before its waiters wake; ``emit(event)`` publishes an event dict; ``slots``
+    bounds concurrent computations across sessions.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        persist: Callable[[Job], None],
+        finished: Callable[[Job], None],
+        emit: Callable[[dict], None],
+        slots: threading.Semaphore,
+        idle_timeout: float = 30.0,
+    ):
+        self._name = name
+        self._persist = persist
+        self._on_finished = finished
+        self._emit = emit
+        self._slots = slots
+        self._idle_timeout = idle_timeout
+        self._queue: queue.Queue[tuple[Job, Task] | None] = queue.Queue()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def submit(self, job: Job, task: Task) -> None:
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the session worker is closed")
+            self._queue.put((job, task))
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._run, name=f"glossplan-worker-{self._name}", daemon=True
+                )
+                self._thread.start()
+
+    def close(self, timeout: float | None = None) -> None:
+        """Stop after the current job (queued jobs are cancelled)."""
+        with self._lock:
+            self._closed = True
+            thread = self._thread
+            self._queue.put(None)
+        if thread is not None:
+            thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=self._idle_timeout)
+            except queue.Empty:
+                with self._lock:
+                    if self._queue.empty():
+                        self._thread = None
+                        return
+                continue
+            if item is None:
+                self._drain()
+                return
+            job, task = item
+            self._execute(job, task)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item is not None:
+                item[0].request_cancel()
+                self._finish(item[0], "cancelled", "cancelled: the server is stopping")
+
+    def _execute(self, job: Job, task: Task) -> None:
+        if job.cancel_requested:
+            self._finish(job, "cancelled", "cancelled before it started")
+            return
+        with self._slots:
+            with job._lock:
+                if job.cancel_requested:
+                    cancelled = True
+                else:
+                    cancelled = False
+                    job.status = "running"
+                    job.updated = time.time()
+            if cancelled:
+                self._finish(job, "cancelled", "cancelled before it started")
+                return
+            self._persist(job)
+            self._emit({"type": "job", "job": job.to_dict()})
+            try:
+                task(Progress(job, self._emit))
+            except Cancelled:
+                self._finish(job, "cancelled", "cancelled")
+                return
+            except ValueError as exc:
+                self._finish(job, "failed", "failed", str(exc), "invalid_input")
+                return
+            except Exception as exc:  # noqa: BLE001 -- a failed job must not kill the worker
+                log.error("job %s failed:\n%s", job.id, traceback.format_exc())
+                self._finish(job, "failed", "failed", f"internal error: {exc!r}", "internal")
+                return
+        if job.status != "done":
+            self._finish(job, "failed", "failed", "internal error: task did not commit", "internal")
+            return
+        job.message = "done"
+        self._on_finished(job)
+        job._finished.set()
+        self._emit({"type": "job", "job": job.to_dict()})
+
+    def _finish(
+        self,
+        job: Job,
+        status: str,
+        message: str,
+        error: str | None = None,
+        error_code: str | None = None,
+    ) -> None:
+        with job._lock:
+            job.status = status
+            job.message = message
+            job.error = error
+            job.error_code = error_code
+            job.updated = time.time()
+        self._persist(job)
+        self._on_finished(job)
+        job._finished.set()
+        self._emit({"type": "job", "job": job.to_dict()})
