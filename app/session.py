@@ -53,7 +53,6 @@ import logging
 import os
 import re
 import secrets
-import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -62,6 +61,7 @@ from typing import Any
 import jsonschema
 
 from app.steps import registry
+from app.steps.export_meshes import MEDIA_TYPES, mesh_file
 from app.steps.spec import StepSpec
 from app.store import JobRecord, StepRecord, Store
 from app.worker import Job, Progress, SessionWorker
@@ -75,13 +75,6 @@ TOKEN_RE = re.compile(r"[A-Za-z0-9_-]{16,128}")
 CASE_SCHEMA_PATH = Path(__file__).resolve().parents[1] / "cases" / "schema.json"
 CASE_FORMAT = "glossplan-case"
 CASE_VERSION = 1
-MESH_MEDIA_TYPES = {
-    "stl": "model/stl",
-    "ply": "application/ply",
-    "obj": "model/obj",
-    "vtu": "application/xml",
-}
-MM = 1e-3
 
 
 class SessionError(Exception):
@@ -443,24 +436,30 @@ class Session:
 
     def value(self, name: str) -> Any:
         """The value of a done step, recomputed on the session worker if not cached."""
+        return self.values(name)[name]
+
+    def values(self, upto: str | None = None) -> dict[str, Any]:
+        """The values of the done steps (up to and including ``upto``), by step name, in plan
+        order; missing ones are recomputed on the session worker."""
         with self._lock:
-            index = next((i for i, r in enumerate(self._records) if r.name == name), None)
-            if index is None:
-                raise NotFound(f"step '{name}' is not done in this session")
-            if index < len(self._values):
-                return self._values[index]
-            job = Job(id=_new_id(), kind="restore", step=name, inputs={})
+            names = [r.name for r in self._records]
+            if upto is not None and upto not in names:
+                raise NotFound(f"step '{upto}' is not done in this session")
+            n = len(names) if upto is None else names.index(upto) + 1
+            if n <= len(self._values):
+                return dict(zip(names[:n], self._values[:n], strict=True))
+            job = Job(id=_new_id(), kind="restore", step=names[n - 1], inputs={})
             self._jobs[job.id] = job
             revision = self._revision
-        result: list[Any] = []
+        result: dict[str, Any] = {}
 
         def task(progress: Progress) -> None:
-            values = self._ensure_values(index + 1, revision, progress)
-            job.finish_done(lambda: result.append(values[index]))
+            values = self._ensure_values(n, revision, progress)
+            job.finish_done(lambda: result.update(zip(names[:n], values, strict=True)))
 
         self._submit(job, task)
         self._wait_or_raise(job)
-        return result[0]
+        return result
 
     def exports(self) -> list[dict]:
         """The downloadable meshes of the done steps: ``step, artifact, formats,
@@ -488,8 +487,9 @@ class Session:
             raise NotFound(
                 f"export '{step}/{artifact}' comes as {', '.join(art.formats)}, not '{fmt}'"
             )
-        mesh = art.build(self.value(step))
-        return _mesh_file(mesh, fmt, self._store.scratch_dir), MESH_MEDIA_TYPES[fmt]
+        values = self.values(step)
+        mesh = art.build(values.pop(step), values)
+        return mesh_file(mesh, fmt, self._store.scratch_dir), MEDIA_TYPES[fmt]
 
     def results(self) -> dict:
         """Every done step's inputs and result summary (JSON, millimetres)."""
@@ -661,22 +661,3 @@ def _flatten(value: Any, prefix: str = ""):
             yield from _flatten(v, f"{prefix}[{i}]")
     else:
         yield prefix, value
-
-
-def _mesh_file(mesh: Any, fmt: str, scratch_dir: Path) -> bytes:
-    """Bytes of a mesh file in millimetres: trimesh for STL/PLY/OBJ, meshio for VTU (which
-    can only write to a named file: a temporary one in the data dir's scratch folder)."""
-    if fmt == "vtu":
-        import meshio
-
-        scaled = meshio.Mesh(
-            mesh.points / MM, mesh.cells, point_data=mesh.point_data, cell_data=mesh.cell_data
-        )
-        with tempfile.TemporaryDirectory(dir=scratch_dir) as tmp:
-            path = Path(tmp) / "mesh.vtu"
-            meshio.write(path, scaled, file_format="vtu")
-            return path.read_bytes()
-    scaled = mesh.copy()
-    scaled.apply_scale(1.0 / MM)
-    data = scaled.export(file_type=fmt)
-    return data.encode() if isinstance(data, str) else data

@@ -8,7 +8,7 @@ import importlib
 
 from app.steps.spec import StepSpec
 
-STEP_MODULES: tuple[str, ...] = ("preop",)
+STEP_MODULES: tuple[str, ...] = ("preop", "delineation", "resection_volume", "resection")
 
 
 def registry() -> tuple[StepSpec, ...]:

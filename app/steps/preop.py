@@ -5,10 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import meshio
-import numpy as np
 import trimesh
 
+from app.steps.export_meshes import voxel_fe_mesh
 from app.steps.spec import Artifact, StepSpec
 from sim.voxel import VoxelMesh
 
@@ -65,17 +64,6 @@ def summarize(value: PreopModel) -> dict:
     }
 
 
-def fe_mesh(value: PreopModel) -> meshio.Mesh:
-    """The voxel FE mesh (m) with point data ``attachment`` (0 free, 1 jaw, 2 hyoid)."""
-    vm = value.voxel
-    attachment = np.zeros(vm.mesh.node_count, dtype=np.int32)
-    attachment[vm.jaw_nodes] = 1
-    attachment[vm.hyoid_nodes] = 2
-    return meshio.Mesh(
-        vm.mesh.nodes, [("hexahedron", vm.mesh.hexes)], point_data={"attachment": attachment}
-    )
-
-
 STEP = StepSpec(
     name="preop",
     title="Pre-operative model",
@@ -84,7 +72,12 @@ STEP = StepSpec(
     compute=compute,
     summarize=summarize,
     artifacts=(
-        Artifact("surface", "surface", "smooth tongue surface", lambda v: v.surface),
-        Artifact("fe_mesh", "volume", "voxel hex FE mesh with attachment nodes", fe_mesh),
+        Artifact("surface", "surface", "smooth tongue surface", lambda v, previous: v.surface),
+        Artifact(
+            "fe_mesh",
+            "volume",
+            "voxel hex FE mesh with attachment nodes",
+            lambda v, previous: voxel_fe_mesh(v.voxel),
+        ),
     ),
 )

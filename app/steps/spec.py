@@ -28,14 +28,15 @@ VOLUME_FORMATS = ("vtu",)
 class Artifact:
     """A downloadable mesh of a step's value.
 
-    ``kind`` ``"surface"``: ``build(value)`` returns a ``trimesh.Trimesh`` (m), offered as
-    STL, PLY and OBJ; ``"volume"``: a ``meshio.Mesh`` (m), offered as VTU. Files are written in
+    ``build(value, previous)`` (the step's value and the earlier steps' values by name)
+    returns, for ``kind`` ``"surface"``, a ``trimesh.Trimesh`` (m), offered as STL, PLY and
+    OBJ; for ``"volume"``, a ``meshio.Mesh`` (m), offered as VTU. Files are written in
     millimetres."""
 
     name: str
     kind: str
     description: str
-    build: Callable[[Any], Any]
+    build: Callable[[Any, Mapping[str, Any]], Any]
 
     @property
     def formats(self) -> tuple[str, ...]:
