@@ -45,6 +45,8 @@ MIN_SEGMENT = 1e-4
 """Shortest chain segment (m); closer consecutive points count as coincident."""
 MIN_ROUNDNESS = 0.01
 """Smallest isoperimetric ratio 4 pi A / P^2 of the chain's outline (1 = circle, 0 = line)."""
+MIN_FLATNESS = 0.02
+"""Smallest ratio of the chain outline's minor to major principal extent (0 = collinear)."""
 MIN_BAND = 0.002
 """Smallest band half-height b (m) of the enclosing structure."""
 MAX_AREA_FRACTION = 0.5
@@ -67,6 +69,7 @@ class SurfaceIndex:
     adjacency: np.ndarray
     twin_face: np.ndarray
     vertex_faces: np.ndarray
+    vertex_normals: np.ndarray
 
     @property
     def area(self) -> float:
@@ -96,6 +99,7 @@ def surface_index(surface: trimesh.Trimesh) -> SurfaceIndex:
         adjacency=readonly(surface.face_adjacency, np.int64),
         twin_face=readonly(twin),
         vertex_faces=readonly(surface.vertex_faces, np.int64),
+        vertex_normals=readonly(surface.vertex_normals, float),
     )
 
 
@@ -157,6 +161,35 @@ def snap_to_surface(
     return np.asarray(closest, float), np.asarray(distance, float), np.asarray(face, np.int64)
 
 
+def _smooth_normals(index: SurfaceIndex, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Vertex normals interpolated (barycentric) at surface ``points`` on ``faces``."""
+    tri = np.asarray(index.surface.faces, dtype=np.int64)[faces]
+    corners = np.asarray(index.surface.vertices, dtype=float)[tri]
+    bary = trimesh.triangles.points_to_barycentric(corners, points)
+    normals = np.einsum("pk,pki->pi", bary, index.vertex_normals[tri])
+    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def chain_normal(chain: np.ndarray, surface_normals: np.ndarray) -> np.ndarray:
+    """Unit normal n0 of the chain's best-fit plane (n, 3 points), turned to the side the
+    surface normals at the points (n, 3) face. Raises :class:`DegenerateChainError` when they
+    do not face one side of that plane (the chain goes around the body)."""
+    rel = chain - chain.mean(axis=0)
+    spread, axes = np.linalg.eigh(rel.T @ rel)
+    if spread[1] <= MIN_FLATNESS**2 * spread[2]:
+        raise DegenerateChainError(
+            "the delineation points are (nearly) collinear: they enclose no area"
+        )
+    normal = axes[:, 0]
+    facing = float((surface_normals @ normal).mean())
+    if abs(facing) < 0.1:
+        raise DegenerateChainError(
+            "the surface at the delineation points does not face one side of the chain "
+            "(does the chain go around the tongue?); delineate an area seen from one side"
+        )
+    return normal if facing > 0 else -normal
+
+
 def _plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     helper = np.eye(3)[np.argmin(np.abs(normal))]
     u = np.cross(normal, helper)
@@ -204,14 +237,6 @@ def chain_outline(chain: np.ndarray, normal: np.ndarray) -> np.ndarray:
     rel = chain - chain.mean(axis=0)
     q = np.stack([rel @ u, rel @ v], axis=1)
     q1 = np.roll(q, -1, axis=0)
-    area = 0.5 * float(np.sum(q[:, 0] * q1[:, 1] - q1[:, 0] * q[:, 1]))
-    perimeter = float(np.linalg.norm(q1 - q, axis=1).sum())
-    roundness = 4.0 * np.pi * abs(area) / perimeter**2 if perimeter > 0 else 0.0
-    if roundness < MIN_ROUNDNESS:
-        raise DegenerateChainError(
-            "the delineation chain is (nearly) collinear: it encloses no area "
-            f"(roundness 4*pi*A/P^2 = {roundness:.2g}, at least {MIN_ROUNDNESS:g} needed)"
-        )
     i, j = np.triu_indices(n, k=2)
     keep = (j - i) % n != n - 1  # drop the first/last segment pair: they share point 0
     i, j = i[keep], j[keep]
@@ -221,6 +246,14 @@ def chain_outline(chain: np.ndarray, normal: np.ndarray) -> np.ndarray:
         raise SelfIntersectingChainError(
             f"the delineation chain crosses itself: segment #{a}-#{(a + 1) % n} meets segment "
             f"#{b}-#{(b + 1) % n}; click the points in order around the area"
+        )
+    area = 0.5 * float(np.sum(q[:, 0] * q1[:, 1] - q1[:, 0] * q[:, 1]))
+    perimeter = float(np.linalg.norm(q1 - q, axis=1).sum())
+    roundness = 4.0 * np.pi * abs(area) / perimeter**2 if perimeter > 0 else 0.0
+    if roundness < MIN_ROUNDNESS:
+        raise DegenerateChainError(
+            "the delineation chain encloses (nearly) no area "
+            f"(roundness 4*pi*A/P^2 = {roundness:.2g}, at least {MIN_ROUNDNESS:g} needed)"
         )
     return q
 
@@ -353,7 +386,7 @@ def delineate(
 
     Raises :class:`TooFewPointsError` (n < 3), :class:`PointOffSurfaceError` (a point more than
     :data:`SNAP_TOLERANCE` from the surface), :class:`DegenerateChainError` (coincident or
-    collinear points, cancelling normals), :class:`SelfIntersectingChainError`,
+    collinear points, a chain around the body), :class:`SelfIntersectingChainError`,
     :class:`EmptySelectionError` (no face enclosed) and :class:`SelectionTooLargeError` (more
     than :data:`MAX_AREA_FRACTION` of the surface area).
     """
@@ -367,14 +400,7 @@ def delineate(
     elif index.surface is not surface:
         raise SelectionMismatchError("the surface index was built for a different surface")
     chain, distance, chain_faces = snap_to_surface(surface, points)
-    mean_normal = index.face_normals[chain_faces].mean(axis=0)
-    strength = float(np.linalg.norm(mean_normal))
-    if strength < 0.1:
-        raise DegenerateChainError(
-            "the surface normals at the delineation points cancel out (does the chain go around "
-            "the tongue?); delineate an area seen from one side"
-        )
-    n0 = mean_normal / strength
+    n0 = chain_normal(chain, _smooth_normals(index, chain, chain_faces))
     outline = chain_outline(chain, n0)
     q1 = np.roll(outline, -1, axis=0)
     signed = np.sum(outline[:, 0] * q1[:, 1] - q1[:, 0] * outline[:, 1])

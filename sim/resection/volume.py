@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
-from sim.intersections import count_self_intersections
+from sim.intersections import segments_pierce_triangles
 from sim.resection.delineation import Selection
 from sim.resection.errors import InvalidVolumeError, ParameterRangeError, SelectionMismatchError
 from sim.resection.frozen import readonly
@@ -201,7 +201,7 @@ def resection_volume(
         ]
     )
     vertices = np.concatenate([cap, halfway, apex[None]])
-    volume = _checked_volume(vertices, faces)
+    volume = _checked_volume(vertices, faces, len(selection.faces))
     return ResectionVolume(
         vertices=readonly(vertices),
         faces=readonly(faces),
@@ -221,18 +221,43 @@ def resection_volume(
     )
 
 
-def _checked_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+def _unique_edges(faces: np.ndarray) -> np.ndarray:
+    return np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+
+
+def _crossings(vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray) -> int:
+    """How many (edge, triangle) pairs, sharing no vertex, cross each other."""
+    seg, tri = vertices[edges], vertices[faces]
+    overlap = np.all(
+        (seg.min(axis=1)[:, None] <= tri.max(axis=1)[None])
+        & (seg.max(axis=1)[:, None] >= tri.min(axis=1)[None]),
+        axis=2,
+    )
+    e, f = np.nonzero(overlap)
+    shared = (faces[f] == edges[e, :1]).any(axis=1) | (faces[f] == edges[e, 1:]).any(axis=1)
+    e, f = e[~shared], f[~shared]
+    t = tri[f]
+    return int(segments_pierce_triangles(seg[e, 0], seg[e, 1], t[:, 0], t[:, 1], t[:, 2]).sum())
+
+
+def _checked_volume(vertices: np.ndarray, faces: np.ndarray, walls_from: int) -> float:
+    """Enclosed volume of the mesh; raises :class:`InvalidVolumeError` if it is not positive or
+    a wall (faces from ``walls_from`` on) crosses the mesh. The top, a translated copy of a
+    surface patch, cannot cross itself."""
     tri = vertices[faces]
     volume = float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
     if volume <= 0:
         raise InvalidVolumeError(
             f"the resection volume is inside out or flat (signed volume {volume * 1e9:.3g} mm^3)"
         )
-    crossings = count_self_intersections(vertices, faces)
+    walls, top = faces[walls_from:], faces[:walls_from]
+    crossings = _crossings(vertices, _unique_edges(faces), walls) + _crossings(
+        vertices, _unique_edges(walls), top
+    )
     if crossings:
         raise InvalidVolumeError(
-            f"the resection volume folds onto itself ({crossings} crossing triangle pairs); "
-            "move the halfway vertices or the apex back"
+            f"the resection volume folds onto itself ({crossings} crossing edges); move the "
+            "halfway vertices or the apex back, or make the halfway plane deeper"
         )
     return volume
 
