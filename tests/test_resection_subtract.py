@@ -85,6 +85,13 @@ def test_box_resection_removes_the_analytic_volume_and_finds_the_wound():
         for i, j in zip(loop, np.roll(loop, -1), strict=True)
     )
     assert res.voxel_mesh.volume < box.volume
+    # Pv(i) map to rim vertices, Phw(i) and Pc (inside the box) are wound vertices
+    assert len(res.border_rim) == len(sel.border)
+    assert set(res.border_rim.tolist()) <= set(res.wound_rim.tolist())
+    np.testing.assert_allclose(
+        res.surface.vertices[res.halfway_surface_vertices], vol.halfway, atol=1e-12
+    )
+    np.testing.assert_allclose(res.surface.vertices[res.apex_surface_vertex], vol.apex, atol=1e-12)
 
 
 @pytest.fixture(scope="module")

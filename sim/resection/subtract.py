@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import manifold3d
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from sim.muscle_field import MuscleField
 from sim.resection.errors import (
@@ -38,7 +39,10 @@ class Resection:
     the volume (None if none was given), ``field_removed`` how many samples went.
     ``wound_wall_vertices`` (W,): new-surface vertices on the wound (the cut faces);
     ``wound_rim`` (R,): the ordered loop of new-surface vertices where the wound meets the
-    untouched surface. ``volume`` carries Pv(i), Phw(i), Pc and the closure line.
+    untouched surface; ``border_rim`` (k,): for each Pv(i) the nearest rim vertex (the edge
+    points suturing pulls). ``halfway_surface_vertices`` (k,) and ``apex_surface_vertex``: the
+    new-surface vertex at each Phw(i) and at Pc, -1 where that point lies outside the tongue
+    (so is not on the wound). ``volume`` carries Pv(i), Phw(i), Pc and the closure line.
     """
 
     surface: trimesh.Trimesh
@@ -51,6 +55,9 @@ class Resection:
     wound_faces: np.ndarray
     wound_wall_vertices: np.ndarray
     wound_rim: np.ndarray
+    border_rim: np.ndarray
+    halfway_surface_vertices: np.ndarray
+    apex_surface_vertex: int
     volume: ResectionVolume
 
     @property
@@ -119,6 +126,12 @@ def _rim_loop(faces: np.ndarray, wound: np.ndarray) -> np.ndarray:
     return np.array(best, dtype=np.int64)
 
 
+def _vertices_at(vertices: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Index of the vertex at each point (P, 3), -1 where none lies within ``tolerance``."""
+    distance, nearest = cKDTree(vertices).query(points)
+    return np.where(distance <= tolerance, nearest, -1).astype(np.int64)
+
+
 def resect(
     surface: trimesh.Trimesh,
     volume: ResectionVolume,
@@ -168,6 +181,15 @@ def resect(
     untouched = np.unique(faces[~wound])
     rim_loop = _rim_loop(faces, wound) if wound.any() else np.zeros(0, np.int64)
     rim_loop = rim_loop[np.isin(rim_loop, untouched)]
+    if len(rim_loop):
+        _, nearest = cKDTree(vertices[rim_loop]).query(volume.border)
+        border_rim = rim_loop[nearest]
+    else:
+        border_rim = np.zeros(0, np.int64)
+    snap = 1e-9 * max(1.0, float(np.abs(vertices).max()))
+    wall_points = vertices[wall]
+    construction = _vertices_at(wall_points, np.vstack([volume.halfway, volume.apex]), snap)
+    construction = np.where(construction >= 0, wall[np.maximum(construction, 0)], -1)
     try:
         voxel_mesh = voxelize(vertices, faces, element_volume, attachments)
     except VoxelMeshError as err:
@@ -188,5 +210,8 @@ def resect(
         wound_faces=readonly(np.flatnonzero(wound)),
         wound_wall_vertices=readonly(wall),
         wound_rim=readonly(rim_loop),
+        border_rim=readonly(border_rim),
+        halfway_surface_vertices=readonly(construction[:-1]),
+        apex_surface_vertex=int(construction[-1]),
         volume=volume,
     )
