@@ -350,6 +350,7 @@ class ApiHandler(BaseHTTPRequestHandler):
         methods)."""
         self.close_connection = True
         self._body_read = True
+        self.request_version = "HTTP/1.1"  # answer with a status line even to non-HTTP input
         codes = {
             400: "bad_request",
             414: "uri_too_long",

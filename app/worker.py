@@ -151,6 +151,12 @@ class SessionWorker:
         self._thread: threading.Thread | None = None
         self._closed = False
 
+    @property
+    def thread_alive(self) -> bool:
+        """Whether the worker thread exists now (it ends after ``idle_timeout`` idle)."""
+        with self._lock:
+            return self._thread is not None
+
     def submit(self, job: Job, task: Task) -> None:
         with self._lock:
             if self._closed:

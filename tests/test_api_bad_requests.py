@@ -1,0 +1,620 @@
+"""Table-driven bad requests: each gets its 4xx JSON error naming the problem, and the
+session's plan stays exactly as it was."""
+
+from __future__ import annotations
+
+import http.client
+import socket
+
+import pytest
+from test_api_client import Client, load_case, server  # noqa: F401 -- fixture
+
+CASE = load_case("example_lateral_border.json")
+PREOP = CASE["steps"][0]["inputs"]
+CHAIN = CASE["steps"][1]["inputs"]["points_mm"]
+
+
+@pytest.fixture(scope="module")
+def sessions(server):  # noqa: F811
+    """Three sessions: 'empty', 'preop' (pre-op model done), 'delineated' (and delineation)."""
+    url, _ = server
+    out = {}
+    for name, steps in (("empty", 0), ("preop", 1), ("delineated", 2)):
+        session_id, c = Client(url).new_session()
+        for step in CASE["steps"][:steps]:
+            assert c.run_step(session_id, step["step"], step["inputs"])["status"] == "done"
+        out[name] = (session_id, c)
+    return out
+
+
+J = {"Content-Type": "application/json"}
+S = "/api/sessions/{id}"
+# (name, session, method, path, json body | None, raw body | None, extra headers, status, code,
+#  words the message must contain)
+CASES = [
+    (
+        "malformed json",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        None,
+        b'{"points_mm": [',
+        J,
+        400,
+        "bad_json",
+        "not valid JSON",
+    ),
+    (
+        "not utf-8",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        None,
+        b'{"a": "\xff"}',
+        J,
+        400,
+        "bad_json",
+        "UTF-8",
+    ),
+    (
+        "NaN literal",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        None,
+        b'{"element_volume_mm3": NaN}',
+        J,
+        400,
+        "bad_json",
+        "NaN",
+    ),
+    (
+        "body not an object",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        [1, 2],
+        None,
+        {},
+        422,
+        "invalid_input",
+        "JSON object",
+    ),
+    (
+        "wrong type",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        {"element_volume_mm3": "big"},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "element_volume_mm3",
+    ),
+    (
+        "boolean is no number",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        {"element_volume_mm3": True},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "element_volume_mm3",
+    ),
+    (
+        "out of range low",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        {"element_volume_mm3": 0.01},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "minimum",
+    ),
+    (
+        "out of range high",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        {"element_volume_mm3": 1e6},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "maximum",
+    ),
+    (
+        "unknown field",
+        "empty",
+        "POST",
+        S + "/steps/preop",
+        {"element_volume": 16},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "element_volume",
+    ),
+    (
+        "missing field",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "points_mm",
+    ),
+    (
+        "too few points",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {"points_mm": CHAIN[:2]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "points_mm",
+    ),
+    (
+        "point of two coordinates",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {"points_mm": [p[:2] for p in CHAIN]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "points_mm",
+    ),
+    (
+        "points off the surface",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {"points_mm": [[p[0], p[1] + 30.0, p[2]] for p in CHAIN]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "mm",
+    ),
+    (
+        "coincident points",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {"points_mm": [CHAIN[0]] * 4},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "",
+    ),
+    (
+        "apex depth out of range",
+        "delineated",
+        "POST",
+        S + "/steps/resection_volume",
+        {"apex_depth_mm": 100},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "apex_depth_mm",
+    ),
+    (
+        "halfway below apex",
+        "delineated",
+        "POST",
+        S + "/steps/resection_volume",
+        {"apex_depth_mm": 5, "halfway_depth_mm": 8},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "halfway depth",
+    ),
+    (
+        "halfway offsets of wrong count",
+        "delineated",
+        "POST",
+        S + "/steps/resection_volume",
+        {"halfway_offsets_mm": [[0, 0, 1]]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "offsets",
+    ),
+    (
+        "step out of order",
+        "preop",
+        "POST",
+        S + "/steps/resection_volume",
+        {},
+        None,
+        {},
+        409,
+        "step_out_of_order",
+        "delineation",
+    ),
+    (
+        "step already done",
+        "delineated",
+        "POST",
+        S + "/steps/preop",
+        PREOP,
+        None,
+        {},
+        409,
+        "step_out_of_order",
+        "already done",
+    ),
+    (
+        "first step skipped",
+        "empty",
+        "POST",
+        S + "/steps/resection",
+        {},
+        None,
+        {},
+        409,
+        "step_out_of_order",
+        "preop",
+    ),
+    (
+        "unknown step",
+        "preop",
+        "POST",
+        S + "/steps/tattoo",
+        {},
+        None,
+        {},
+        404,
+        "unknown_step",
+        "tattoo",
+    ),
+    (
+        "nothing to undo",
+        "empty",
+        "POST",
+        S + "/undo",
+        None,
+        None,
+        {},
+        409,
+        "nothing_to_undo",
+        "empty",
+    ),
+    (
+        "unknown route",
+        "preop",
+        "GET",
+        S + "/nothing",
+        None,
+        None,
+        {},
+        404,
+        "unknown_route",
+        "/nothing",
+    ),
+    (
+        "unknown api root",
+        "preop",
+        "GET",
+        "/api/v2/sessions",
+        None,
+        None,
+        {},
+        404,
+        "unknown_route",
+        "",
+    ),
+    (
+        "method not allowed",
+        "preop",
+        "DELETE",
+        S,
+        None,
+        None,
+        {},
+        405,
+        "method_not_allowed",
+        "DELETE",
+    ),
+    (
+        "path traversal",
+        "preop",
+        "GET",
+        "/api/sessions/../../../etc/passwd",
+        None,
+        None,
+        {},
+        404,
+        "unknown_route",
+        "",
+    ),
+    (
+        "encoded traversal in export",
+        "preop",
+        "GET",
+        S + "/exports/preop/..%2F..%2Fglossplan.sqlite3",
+        None,
+        None,
+        {},
+        404,
+        "unknown_route",
+        "",
+    ),
+    (
+        "export of a step not done",
+        "preop",
+        "GET",
+        S + "/exports/resection/surface.stl",
+        None,
+        None,
+        {},
+        404,
+        "not_found",
+        "resection",
+    ),
+    (
+        "export format not offered",
+        "preop",
+        "GET",
+        S + "/exports/preop/surface.vtu",
+        None,
+        None,
+        {},
+        404,
+        "not_found",
+        "vtu",
+    ),
+    (
+        "unknown artifact",
+        "preop",
+        "GET",
+        S + "/exports/preop/secrets.stl",
+        None,
+        None,
+        {},
+        404,
+        "not_found",
+        "secrets",
+    ),
+    (
+        "unknown job",
+        "preop",
+        "GET",
+        S + "/jobs/AAAAAAAAAAAAAAAA",
+        None,
+        None,
+        {},
+        404,
+        "not_found",
+        "AAAAAAAAAAAAAAAA",
+    ),
+    (
+        "cancel unknown job",
+        "preop",
+        "POST",
+        S + "/jobs/AAAAAAAAAAAAAAAA/cancel",
+        None,
+        None,
+        {},
+        404,
+        "not_found",
+        "",
+    ),
+    ("malformed job id", "preop", "GET", S + "/jobs/x", None, None, {}, 404, "unknown_route", ""),
+    (
+        "missing token",
+        "preop",
+        "GET",
+        S,
+        None,
+        None,
+        {"Authorization": None},
+        401,
+        "unauthorized",
+        "Authorization",
+    ),
+    (
+        "not a bearer token",
+        "preop",
+        "GET",
+        S,
+        None,
+        None,
+        {"Authorization": "Basic dTpw"},
+        401,
+        "unauthorized",
+        "Bearer",
+    ),
+    (
+        "wrong token",
+        "preop",
+        "GET",
+        S,
+        None,
+        None,
+        {"Authorization": "Bearer " + "x" * 43},
+        404,
+        "not_found",
+        "",
+    ),
+    (
+        "wrong token on a step",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        {"points_mm": CHAIN},
+        None,
+        {"Authorization": "Bearer " + "y" * 43},
+        404,
+        "not_found",
+        "",
+    ),
+    (
+        "body too large",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        None,
+        b"[" + b"0," * (600 * 1024) + b"0]",
+        J,
+        413,
+        "body_too_large",
+        "limit",
+    ),
+    (
+        "wrong content type",
+        "preop",
+        "POST",
+        S + "/steps/delineation",
+        None,
+        b"points=1",
+        {"Content-Type": "application/x-www-form-urlencoded"},
+        415,
+        "unsupported_media_type",
+        "application/json",
+    ),
+    (
+        "put plan without body",
+        "preop",
+        "PUT",
+        S + "/plan",
+        None,
+        None,
+        {},
+        400,
+        "bad_request",
+        "case file",
+    ),
+    (
+        "case without format",
+        "preop",
+        "PUT",
+        S + "/plan",
+        {"version": 1, "steps": CASE["steps"]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "format",
+    ),
+    (
+        "case with steps out of order",
+        "preop",
+        "PUT",
+        S + "/plan",
+        {**CASE, "steps": CASE["steps"][1:]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "expected step",
+    ),
+    (
+        "case with bad inputs",
+        "preop",
+        "PUT",
+        S + "/plan",
+        {**CASE, "steps": [{"step": "preop", "inputs": {"element_volume_mm3": -1}}]},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "element_volume_mm3",
+    ),
+    (
+        "case with unknown field",
+        "preop",
+        "PUT",
+        S + "/plan",
+        {**CASE, "surgeon": "x"},
+        None,
+        {},
+        422,
+        "invalid_input",
+        "surgeon",
+    ),
+]
+
+
+def _snapshot(c: Client, session_id: str):
+    state = c.get(f"/api/sessions/{session_id}").json()
+    plan = c.get(f"/api/sessions/{session_id}/plan").json()
+    return state["steps"], state["step_reached"], state["busy"], plan
+
+
+@pytest.mark.parametrize(
+    "name,session,method,path,body,raw,headers,status,code,words",
+    CASES,
+    ids=[c[0] for c in CASES],
+)
+def test_bad_request(
+    sessions, name, session, method, path, body, raw, headers, status, code, words
+):
+    session_id, c = sessions[session]
+    before = _snapshot(c, session_id)
+    h = {k: v for k, v in headers.items() if v is not None}
+    client = Client(f"http://{c.host}:{c.port}", None if "Authorization" in headers else c.token)
+    r = client.request(method, path.replace("{id}", session_id), body, headers=h, raw=raw)
+    assert r.status == status, (r.status, r.body)
+    assert r.headers["Content-Type"] == "application/json"
+    error = r.json()["error"]
+    assert error["code"] == code
+    assert words.lower() in error["message"].lower(), error["message"]
+    assert _snapshot(c, session_id) == before
+
+
+def test_chunked_body_refused(sessions):
+    session_id, c = sessions["preop"]
+    before = _snapshot(c, session_id)
+    conn = http.client.HTTPConnection(c.host, c.port, timeout=30)
+    conn.putrequest("POST", f"/api/sessions/{session_id}/steps/delineation")
+    conn.putheader("Authorization", f"Bearer {c.token}")
+    conn.putheader("Transfer-Encoding", "chunked")
+    conn.endheaders()
+    conn.send(b"2\r\n{}\r\n0\r\n\r\n")
+    r = conn.getresponse()
+    assert r.status == 411
+    conn.close()
+    assert _snapshot(c, session_id) == before
+
+
+def test_garbage_request_line_gets_json_error(sessions):
+    _, c = sessions["preop"]
+    with socket.create_connection((c.host, c.port), timeout=10) as s:
+        s.sendall(b"NOT A REQUEST\r\n\r\n")
+        reply = b""
+        while chunk := s.recv(4096):
+            reply += chunk
+    assert reply.startswith(b"HTTP/1.1 400") and b'"error"' in reply
+
+
+def test_connection_stays_usable_after_refused_body(sessions):
+    session_id, c = sessions["preop"]
+    conn = http.client.HTTPConnection(c.host, c.port, timeout=30)
+    auth = {"Authorization": f"Bearer {c.token}", "Content-Type": "application/json"}
+    conn.request(
+        "POST", f"/api/sessions/{session_id}/steps/delineation", body=b" " * (1 << 21), headers=auth
+    )
+    r = conn.getresponse()
+    r.read()
+    assert r.status == 413
+    conn.request("GET", f"/api/sessions/{session_id}", headers=auth)
+    r = conn.getresponse()
+    assert r.status == 200 and b"step_reached" in r.read()
+    conn.close()

@@ -1,0 +1,181 @@
+"""A small HTTP client for the API tests (imported by the other ``test_api_*`` modules), and
+tests of the API's self-description: every route in the OpenAPI document is served."""
+
+from __future__ import annotations
+
+import contextlib
+import http.client
+import json
+import re
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from app.api import ROUTES, ApiServer
+from app.session import SessionManager
+from app.store import Store
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+
+
+class Response:
+    def __init__(self, status: int, headers: dict, body: bytes):
+        self.status = status
+        self.headers = headers
+        self.body = body
+
+    def json(self):
+        return json.loads(self.body)
+
+    @property
+    def error_code(self) -> str | None:
+        try:
+            return self.json()["error"]["code"]
+        except (ValueError, KeyError, TypeError):
+            return None
+
+
+class Client:
+    """Loopback HTTP client; ``token`` is sent as ``Authorization: Bearer`` when set."""
+
+    def __init__(self, base: str, token: str | None = None, timeout: float = 60.0):
+        m = re.fullmatch(r"http://([^:/]+):(\d+)", base)
+        self.host, self.port = m.group(1), int(m.group(2))
+        self.token = token
+        self.timeout = timeout
+
+    def request(
+        self,
+        method: str,
+        path: str,
+        body=None,
+        headers: dict | None = None,
+        raw: bytes | None = None,
+    ) -> Response:
+        h = {} if headers is None else dict(headers)
+        if self.token is not None and "Authorization" not in h:
+            h["Authorization"] = f"Bearer {self.token}"
+        data = raw
+        if body is not None:
+            data = json.dumps(body).encode()
+            h.setdefault("Content-Type", "application/json")
+        conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+        try:
+            conn.request(method, path, body=data, headers=h)
+            r = conn.getresponse()
+            return Response(r.status, dict(r.getheaders()), r.read())
+        finally:
+            conn.close()
+
+    def get(self, path, **kw):
+        return self.request("GET", path, **kw)
+
+    def post(self, path, body=None, **kw):
+        return self.request("POST", path, body, **kw)
+
+    def put(self, path, body=None, **kw):
+        return self.request("PUT", path, body, **kw)
+
+    def new_session(self) -> tuple[str, Client]:
+        """Create a session; returns its id and a client carrying its token."""
+        r = self.post("/api/sessions")
+        assert r.status == 201, r.body
+        out = r.json()
+        return out["session_id"], Client(
+            f"http://{self.host}:{self.port}", out["token"], self.timeout
+        )
+
+    def wait_job(self, session_id: str, job_id: str, timeout: float = 120.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            r = self.get(f"/api/sessions/{session_id}/jobs/{job_id}")
+            assert r.status == 200, r.body
+            job = r.json()
+            if job["status"] in ("done", "failed", "cancelled", "interrupted"):
+                return job
+            assert time.monotonic() < deadline, f"job {job_id} still {job['status']}"
+            time.sleep(0.02)
+
+    def run_step(self, session_id: str, step: str, inputs: dict) -> dict:
+        """POST a step; for a heavy step wait for its job. Returns the final job."""
+        r = self.post(f"/api/sessions/{session_id}/steps/{step}", inputs)
+        assert r.status in (200, 202), (r.status, r.body)
+        job = r.json()["job"]
+        return job if r.status == 200 else self.wait_job(session_id, job["job_id"])
+
+
+@contextlib.contextmanager
+def api_server(data_dir: Path, **manager_options):
+    """An API server on a free loopback port over a fresh store in ``data_dir``; yields
+    ``(base_url, manager)``."""
+    store = Store(data_dir)
+    manager = SessionManager(store, **manager_options)
+    server = ApiServer(("127.0.0.1", 0), manager, sse_keepalive=0.2)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield server.url, manager
+    finally:
+        server.stop()
+        thread.join(10)
+        manager.close()
+        store.close()
+
+
+def load_case(name: str) -> dict:
+    return json.loads((CASES / name).read_text())
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with api_server(tmp_path_factory.mktemp("api")) as (url, manager):
+        yield url, manager
+
+
+def test_openapi_lists_every_route_and_each_is_served(server):
+    url, manager = server
+    client = Client(url)
+    doc = client.get("/api/openapi.json").json()
+    assert doc["openapi"].startswith("3.")
+    for route in ROUTES:
+        if route.handler == "run_step":
+            for spec in manager.steps:
+                path = route.template.replace("{step}", spec.name)
+                assert route.method.lower() in doc["paths"][path]
+                assert f"{spec.name}_inputs" in doc["components"]["schemas"]
+        else:
+            assert route.method.lower() in doc["paths"][route.template]
+    session_id, c = client.new_session()
+    fill = {
+        "session_id": session_id,
+        "job_id": "A" * 16,
+        "step": "preop",
+        "artifact": "surface",
+        "format": "stl",
+    }
+    for path, ops in doc["paths"].items():
+        concrete = re.sub(r"{(\w+)}", lambda m: fill[m.group(1)], path)
+        for method in ops:
+            if path.endswith("/events"):
+                continue  # streams: tested in test_api_events
+            r = c.request(method.upper(), concrete, {} if method in ("post", "put") else None)
+            assert r.error_code not in ("unknown_route", "method_not_allowed"), (path, r.body)
+            assert r.headers["Content-Type"].split(";")[0] in (
+                "application/json",
+                "text/csv",
+                "model/stl",
+            )
+
+
+def test_steps_listing_matches_registry(server):
+    url, manager = server
+    steps = Client(url).get("/api/steps").json()["steps"]
+    assert [s["name"] for s in steps] == [s.name for s in manager.steps]
+    assert [s["name"] for s in steps][:4] == [
+        "preop",
+        "delineation",
+        "resection_volume",
+        "resection",
+    ]

@@ -1,0 +1,197 @@
+"""The in-process session API (what the viser UI calls): steps in order, undo, atomic replay,
+busy plans, restart with recomputed values, stale jobs reported interrupted, the data-dir lock
+and token checks."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.session import Conflict, InvalidInput, NotFound, SessionManager
+from app.steps.spec import StepSpec
+from app.store import JobRecord, Store, StoreError
+
+CASE = json.loads(
+    (Path(__file__).resolve().parents[1] / "cases" / "example_lateral_border.json").read_text()
+)
+STEPS = CASE["steps"]
+
+
+@pytest.fixture
+def manager(tmp_path):
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    yield m
+    m.close()
+    store.close()
+
+
+def new_session(manager):
+    session_id, token = manager.create()
+    return manager.get(session_id, token)
+
+
+def test_steps_undo_and_redo(manager):
+    s = new_session(manager)
+    assert s.state()["next_step"] == "preop" and s.state()["step_reached"] is None
+    for step in STEPS[:3]:
+        job = s.run_step(step["step"], step["inputs"])
+        assert job.status == "done"
+    summaries = [x["summary"] for x in s.state()["steps"]]
+    assert s.state()["step_reached"] == "resection_volume"
+    area = s.value("delineation").area
+    np.testing.assert_allclose(area * 1e6, summaries[1]["area_mm2"])
+    state = s.undo()
+    assert state["step_reached"] == "delineation" and state["next_step"] == "resection_volume"
+    with pytest.raises(NotFound):
+        s.value("resection_volume")
+    deeper = s.run_step("resection_volume", {"apex_depth_mm": 15, "halfway_depth_mm": 7.5})
+    assert deeper.status == "done"
+    # a deeper apex with the same proportions gives a larger volume
+    assert s.state()["steps"][2]["summary"]["volume_mm3"] > summaries[2]["volume_mm3"]
+    s.undo()
+    s.run_step("resection_volume", STEPS[2]["inputs"])
+    assert [x["summary"] for x in s.state()["steps"]] == summaries
+    s.undo(), s.undo(), s.undo()
+    assert s.plan()["steps"] == []
+    with pytest.raises(Conflict) as err:
+        s.undo()
+    assert err.value.code == "nothing_to_undo"
+
+
+def test_order_and_input_errors_change_nothing(manager):
+    s = new_session(manager)
+    with pytest.raises(Conflict) as err:
+        s.run_step("delineation", STEPS[1]["inputs"])
+    assert err.value.code == "step_out_of_order"
+    with pytest.raises(InvalidInput, match="element_volume_mm3"):
+        s.run_step("preop", {"element_volume_mm3": -3})
+    with pytest.raises(NotFound):
+        s.run_step("tattoo", {})
+    s.run_step("preop", STEPS[0]["inputs"])
+    with pytest.raises(InvalidInput):  # raised by sim.resection.delineate: off the surface
+        s.run_step("delineation", {"points_mm": [[0, 0, 0], [1, 0, 0], [0, 1, 0]]})
+    assert [x["step"] for x in s.state()["steps"]] == ["preop"]
+    assert s.state()["last_job"]["status"] == "failed"
+
+
+def test_replay_is_atomic_and_reuses_cached_values(manager):
+    s = new_session(manager)
+    s.run_step("preop", STEPS[0]["inputs"])
+    preop = s.value("preop")
+    job = s.replay(CASE, wait=True)
+    assert job.status == "done"
+    assert s.value("preop") is preop  # same name and inputs: the cached value is kept
+    plan = s.plan()
+    broken = {
+        **CASE,
+        "steps": [
+            STEPS[0],
+            {"step": "delineation", "inputs": {"points_mm": [[0, 0, 0], [1, 0, 0], [0, 1, 0]]}},
+        ],
+    }
+    with pytest.raises(InvalidInput):
+        s.replay(broken, wait=True)
+    assert s.plan() == plan and s.state()["step_reached"] == "resection"
+    with pytest.raises(InvalidInput, match="expected step 'preop'"):
+        s.replay({**CASE, "steps": STEPS[1:]})
+    assert s.plan() == plan
+
+
+def test_busy_while_a_heavy_step_runs(manager):
+    gate = threading.Event()
+
+    def slow(inputs, previous, progress):
+        while not gate.wait(0.01):
+            progress(0.5, "waiting")
+        return inputs["x"]
+
+    heavy = StepSpec(
+        "slow",
+        "Slow",
+        True,
+        {"type": "object", "properties": {"x": {"type": "number", "default": 1.0}}},
+        slow,
+        lambda v: {"x": v},
+    )
+    m = SessionManager(manager.store, steps=manager.steps[:1] + (heavy,))
+    session_id, token = m.create()
+    s = m.get(session_id, token)
+    s.run_step("preop", STEPS[0]["inputs"])
+    job = s.run_step("slow", {"x": 2.0})
+    assert job.status in ("queued", "running") and s.state()["busy"]
+    for call in (
+        lambda: s.undo(),
+        lambda: s.run_step("slow", {}),
+        lambda: s.replay({**CASE, "steps": STEPS[:1]}),
+    ):
+        with pytest.raises(Conflict) as err:
+            call()
+        assert err.value.code == "busy"
+    gate.set()
+    assert job.wait(10) and job.status == "done"
+    assert s.state()["steps"][-1] == {"step": "slow", "inputs": {"x": 2.0}, "summary": {"x": 2.0}}
+    m.close()
+
+
+def test_restart_recomputes_identical_values_and_reports_stale_jobs(tmp_path):
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    session_id, token = m.create()
+    s = m.get(session_id, token)
+    s.replay({**CASE, "steps": STEPS[:3]}, wait=True)
+    files = {
+        (a, f): s.export(st, a, f)[0]
+        for st, a, f in (
+            ("preop", "fe_mesh", "vtu"),
+            ("delineation", "selected_area", "ply"),
+            ("resection_volume", "volume", "stl"),
+        )
+    }
+    # a job that was running when the process died
+    now = time.time()
+    store.add_job(
+        JobRecord("R" * 16, session_id, "step", "resection", {}, "running", "", None, now, now)
+    )
+    with pytest.raises(StoreError, match="in use"):
+        Store(tmp_path)
+    m.close()
+    store.close()
+
+    store = Store(tmp_path)
+    assert store.recovered_jobs == 1
+    m = SessionManager(store)
+    s = m.get(session_id, token)
+    state = s.state()
+    assert state["step_reached"] == "resection_volume" and not state["busy"]
+    assert state["last_job"]["status"] == "interrupted"
+    assert s.job("R" * 16)["status"] == "interrupted"
+    for (a, f), data in files.items():
+        step = {"fe_mesh": "preop", "selected_area": "delineation", "volume": "resection_volume"}
+        assert s.export(step[a], a, f)[0] == data
+    with pytest.raises(NotFound):
+        m.get(session_id, token[:-1] + ("A" if token[-1] != "A" else "B"))
+    with pytest.raises(NotFound):
+        m.get("../../etc/passwd", token)
+    m.close()
+    store.close()
+
+
+def test_events_reach_subscribers(manager):
+    s = new_session(manager)
+    seen = []
+    unsubscribe = s.subscribe(seen.append)
+    s.run_step("preop", STEPS[0]["inputs"])
+    s.undo()
+    unsubscribe()
+    s.run_step("preop", STEPS[0]["inputs"])
+    kinds = [e["type"] for e in seen]
+    assert kinds[-2:] == ["plan", "plan"]  # after the step, after the undo
+    statuses = [e["job"]["status"] for e in seen if e["type"] == "job"]
+    assert statuses[0] == "running" and statuses[-1] == "done"
+    assert seen[-1]["state"]["steps"] == []

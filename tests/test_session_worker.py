@@ -1,0 +1,161 @@
+"""The session worker: jobs run in order on one thread, report progress and frames, stop at
+their next report when cancelled, fail cleanly, and a shared semaphore bounds how many
+sessions compute at once; an idle worker's thread ends and restarts on demand."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from app.worker import Job, SessionWorker
+
+
+class Recorder:
+    def __init__(self):
+        self.events, self.persisted, self.finished = [], [], []
+        self.lock = threading.Lock()
+
+    def emit(self, event):
+        with self.lock:
+            self.events.append(event)
+
+    def persist(self, job):
+        self.persisted.append(job.status)
+
+    def done(self, job):
+        self.finished.append((job.id, job.status))
+
+
+def worker(rec: Recorder, slots=None, idle=5.0) -> SessionWorker:
+    return SessionWorker(
+        "t", rec.persist, rec.done, rec.emit, slots or threading.Semaphore(4), idle
+    )
+
+
+def job(name: str) -> Job:
+    return Job(id=name, kind="step", step=name, inputs={})
+
+
+def test_progress_frames_and_commit_in_order():
+    rec = Recorder()
+    w = worker(rec)
+    committed = []
+
+    def task(progress):
+        for i in range(5):
+            progress(i / 5, f"part {i}", frame={"i": i})
+        j.finish_done(lambda: committed.append(True))
+
+    j = job("a")
+    w.submit(j, task)
+    assert j.wait(10) and j.status == "done" and committed == [True]
+    frames = [e["frame"]["i"] for e in rec.events if e["type"] == "frame"]
+    assert frames == [0, 1, 2, 3, 4]
+    progress = [e["job"]["progress"] for e in rec.events if e["type"] == "job"]
+    assert progress == sorted(progress) and progress[-1] == 1.0
+    assert rec.events[-1]["job"]["status"] == "done"
+    w.close(5)
+
+
+def test_cancel_running_and_queued_jobs():
+    rec = Recorder()
+    w = worker(rec)
+    started = threading.Event()
+    committed = []
+
+    def endless(progress):
+        started.set()
+        while True:
+            progress(0.5, "working")
+            time.sleep(0.005)
+
+    def never(progress):
+        committed.append("never")
+
+    a, b = job("a"), job("b")
+    w.submit(a, endless)
+    w.submit(b, never)
+    assert started.wait(10)
+    assert b.request_cancel() and a.request_cancel()
+    assert a.wait(10) and b.wait(10)
+    assert (a.status, b.status) == ("cancelled", "cancelled") and committed == []
+    assert not a.request_cancel()  # finished jobs cannot be cancelled
+    # a cancel that comes after the last report still prevents the commit
+    c = job("c")
+    w.submit(c, lambda progress: (c.request_cancel(), c.finish_done(lambda: committed.append(1))))
+    assert c.wait(10) and c.status == "cancelled" and committed == []
+    w.close(5)
+
+
+def test_failures_are_reported_and_the_worker_goes_on():
+    rec = Recorder()
+    w = worker(rec)
+    bad, broken, good = job("bad"), job("broken"), job("good")
+
+    def invalid(progress):
+        raise ValueError("apex depth must be in [2, 40] mm")
+
+    def crash(progress):
+        raise RuntimeError("boom")
+
+    w.submit(bad, invalid)
+    w.submit(broken, crash)
+    w.submit(good, lambda progress: good.finish_done(lambda: None))
+    for j in (bad, broken, good):
+        assert j.wait(10)
+    assert (bad.status, bad.error_code, bad.error) == (
+        "failed",
+        "invalid_input",
+        "apex depth must be in [2, 40] mm",
+    )
+    assert broken.status == "failed" and broken.error_code == "internal"
+    assert "boom" in broken.error
+    assert good.status == "done"
+    assert [s for _, s in rec.finished] == ["failed", "failed", "done"]
+    w.close(5)
+
+
+def test_slots_bound_concurrency_across_sessions():
+    slots = threading.Semaphore(2)
+    running, peak, lock = [0], [0], threading.Lock()
+
+    def task_for(j):
+        def task(progress):
+            with lock:
+                running[0] += 1
+                peak[0] = max(peak[0], running[0])
+            time.sleep(0.02)
+            with lock:
+                running[0] -= 1
+            j.finish_done(lambda: None)
+
+        return task
+
+    workers = [worker(Recorder(), slots) for _ in range(6)]
+    jobs = []
+    for i, w in enumerate(workers):
+        for k in range(3):
+            j = job(f"{i}-{k}")
+            jobs.append(j)
+            w.submit(j, task_for(j))
+    for j in jobs:
+        assert j.wait(20) and j.status == "done"
+    assert peak[0] == 2
+    for w in workers:
+        w.close(5)
+
+
+def test_idle_thread_ends_and_restarts():
+    rec = Recorder()
+    w = worker(rec, idle=0.05)
+    first = job("first")
+    w.submit(first, lambda p: first.finish_done(lambda: None))
+    assert first.wait(10)
+    deadline = time.monotonic() + 5
+    while w.thread_alive:
+        assert time.monotonic() < deadline, "idle worker thread did not end"
+        time.sleep(0.01)
+    second = job("second")
+    w.submit(second, lambda p: second.finish_done(lambda: None))
+    assert second.wait(10) and second.status == "done"
+    w.close(5)
