@@ -174,3 +174,11 @@ def test_step_by_step_equals_replay_then_undo_walks_back(server, replayed):  # n
     # redo after undo: the same first step again gives the same result
     c.run_step(session_id, "preop", case["steps"][0]["inputs"])
     assert c.get(f"/api/sessions/{session_id}").json()["steps"] == expected[:1]
+
+
+def test_readme_documents_every_step_and_input():
+    readme = (CASES / "README.md").read_text()
+    for spec in registry():
+        assert f"### `{spec.name}`" in readme, spec.name
+        for key in spec.input_schema.get("properties", {}):
+            assert f"`{key}`" in readme, (spec.name, key)
