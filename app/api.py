@@ -157,6 +157,128 @@ ROUTES: tuple[Route, ...] = (
 )
 
 
+_JOB = {
+    "type": "object",
+    "required": ["job_id", "kind", "step", "status", "progress", "message", "error"],
+    "properties": {
+        "job_id": {"type": "string"},
+        "kind": {"enum": ["step", "replay", "restore"]},
+        "step": {"type": ["string", "null"]},
+        "status": {"enum": ["queued", "running", "done", "failed", "cancelled", "interrupted"]},
+        "progress": {"type": "number", "minimum": 0, "maximum": 1},
+        "message": {"type": "string"},
+        "error": {"type": ["string", "null"]},
+        "created": {"type": "number", "description": "Unix time, s"},
+        "updated": {"type": "number", "description": "Unix time, s"},
+    },
+}
+_STEP_RECORD = {
+    "type": "object",
+    "required": ["step", "inputs", "summary"],
+    "properties": {
+        "step": {"type": "string"},
+        "inputs": {"type": "object", "description": "recorded inputs, mm, defaults filled in"},
+        "summary": {"type": "object", "description": "results, mm (keys carry unit suffixes)"},
+    },
+}
+_JOB_OR_NULL = {"oneOf": [{"$ref": "#/components/schemas/Job"}, {"type": "null"}]}
+RESPONSE_SCHEMAS: dict[str, dict] = {
+    "Job": _JOB,
+    "State": {
+        "type": "object",
+        "required": [
+            "session_id",
+            "steps",
+            "step_reached",
+            "next_step",
+            "plan_steps",
+            "busy",
+            "active_job",
+            "last_job",
+        ],
+        "properties": {
+            "session_id": {"type": "string"},
+            "steps": {"type": "array", "items": _STEP_RECORD},
+            "step_reached": {"type": ["string", "null"]},
+            "next_step": {"type": ["string", "null"]},
+            "plan_steps": {"type": "array", "items": {"type": "string"}},
+            "busy": {"type": "boolean"},
+            "active_job": _JOB_OR_NULL,
+            "last_job": _JOB_OR_NULL,
+        },
+    },
+    "SessionCreated": {
+        "type": "object",
+        "required": ["session_id", "token", "state"],
+        "properties": {
+            "session_id": {"type": "string"},
+            "token": {"type": "string", "description": "send as 'Authorization: Bearer'"},
+            "state": {"$ref": "#/components/schemas/State"},
+        },
+    },
+    "StepResult": {
+        "type": "object",
+        "required": ["job"],
+        "properties": {
+            "job": {"$ref": "#/components/schemas/Job"},
+            "state": {"$ref": "#/components/schemas/State"},
+        },
+    },
+    "JobAccepted": {
+        "type": "object",
+        "required": ["job"],
+        "properties": {"job": {"$ref": "#/components/schemas/Job"}},
+    },
+    "JobList": {
+        "type": "object",
+        "required": ["jobs"],
+        "properties": {"jobs": {"type": "array", "items": {"$ref": "#/components/schemas/Job"}}},
+    },
+    "Results": {
+        "type": "object",
+        "required": ["session_id", "steps"],
+        "properties": {
+            "session_id": {"type": "string"},
+            "steps": {"type": "array", "items": _STEP_RECORD},
+        },
+    },
+    "Exports": {
+        "type": "object",
+        "required": ["exports"],
+        "properties": {
+            "exports": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "required": ["step", "artifact", "formats", "description", "urls"],
+                    "properties": {
+                        "step": {"type": "string"},
+                        "artifact": {"type": "string"},
+                        "formats": {"type": "array", "items": {"type": "string"}},
+                        "description": {"type": "string"},
+                        "urls": {"type": "object", "additionalProperties": {"type": "string"}},
+                    },
+                },
+            }
+        },
+    },
+}
+"""Component schemas of JSON responses, by name."""
+RESPONSE_OF_HANDLER = {
+    "create": "SessionCreated",
+    "state": "State",
+    "run_step": "StepResult",
+    "undo": "State",
+    "get_plan": "Case",
+    "put_plan": "JobAccepted",
+    "jobs": "JobList",
+    "job": "Job",
+    "cancel": "Job",
+    "exports": "Exports",
+    "results_json": "Results",
+}
+
+
 class ApiServer(ThreadingHTTPServer):
     """The API server: ``ApiServer((host, port), manager)``; port 0 picks a free port
     (read ``server_address``). Call :meth:`stop` to end it and its event streams."""
@@ -564,7 +686,21 @@ def openapi(manager: SessionManager) -> dict:
                     for p in re.findall(r"{(\w+)}", template)
                 ],
                 "responses": {
-                    str(route.success): {"description": "success", "content": {route.media: {}}},
+                    str(route.success): {
+                        "description": "success",
+                        "content": {
+                            route.media: (
+                                {
+                                    "schema": {
+                                        "$ref": "#/components/schemas/"
+                                        + RESPONSE_OF_HANDLER[route.handler]
+                                    }
+                                }
+                                if route.handler in RESPONSE_OF_HANDLER
+                                else {}
+                            )
+                        },
+                    },
                     "4XX": {
                         "description": "the request was refused; nothing changed",
                         "content": {"application/json": {"schema": error}},
@@ -586,7 +722,9 @@ def openapi(manager: SessionManager) -> dict:
                 }
                 op["responses"]["202"] = {
                     "description": "heavy step: queued as a job",
-                    "content": {"application/json": {}},
+                    "content": {
+                        "application/json": {"schema": {"$ref": "#/components/schemas/StepResult"}}
+                    },
                 }
             elif route.body == "case":
                 op["requestBody"] = {
@@ -609,6 +747,7 @@ def openapi(manager: SessionManager) -> dict:
             },
         },
         "Case": {k: v for k, v in manager.case_schema.items() if k not in ("$schema", "$id")},
+        **RESPONSE_SCHEMAS,
     }
     for spec in manager.steps:
         schemas[f"{spec.name}_inputs"] = spec.input_schema

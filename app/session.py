@@ -54,6 +54,7 @@ import os
 import re
 import secrets
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -173,7 +174,9 @@ class SessionManager:
 
     ``steps``: the step registry (default :func:`app.steps.registry`); ``max_parallel``:
     how many sessions may compute at once (default: CPU count); ``idle_timeout``: seconds
-    before an idle session worker thread ends.
+    before an idle session worker thread ends; ``max_cached_sessions``: how many sessions
+    keep their step values (meshes) in memory; the least recently used others drop them and
+    recompute them when next needed.
     """
 
     def __init__(
@@ -182,8 +185,10 @@ class SessionManager:
         steps: Sequence[StepSpec] | None = None,
         max_parallel: int | None = None,
         idle_timeout: float = 30.0,
+        max_cached_sessions: int = 32,
     ):
         self.store = store
+        self._max_cached = max(1, int(max_cached_sessions))
         self.steps = tuple(registry() if steps is None else steps)
         self.case_schema = load_case_schema()
         self._slots = threading.Semaphore(max_parallel or os.cpu_count() or 1)
@@ -224,6 +229,17 @@ class SessionManager:
         for s in sessions:
             s._close(timeout)
 
+    def _evict_values(self) -> None:
+        """Drop the cached values of idle sessions beyond the ``max_cached_sessions`` most
+        recently used."""
+        with self._lock:
+            sessions = list(self._sessions.values())
+        cached = sorted(
+            (s for s in sessions if s.cached_step_count), key=lambda s: s._last_used, reverse=True
+        )
+        for s in cached[self._max_cached :]:
+            s._drop_values()
+
 
 class Session:
     """One plan and its jobs. Get it from :meth:`SessionManager.get`; see the module
@@ -235,6 +251,8 @@ class Session:
         self._steps = manager.steps
         self._spec_by_name = {s.name: s for s in self._steps}
         self._case_schema = manager.case_schema
+        self._evict = manager._evict_values
+        self._last_used = time.monotonic()
         self._lock = threading.RLock()
         self._records: list[StepRecord] = self._store.steps(session_id)
         self._values: list[Any] = []
@@ -258,6 +276,7 @@ class Session:
         (the last done step or None), ``next_step`` (or None when complete), ``plan_steps``
         (the full order), ``busy``, ``active_job`` and ``last_job`` (job dicts or None; a job
         whose process died reads ``interrupted``)."""
+        self._last_used = time.monotonic()
         with self._lock:
             records = list(self._records)
             active = self._active.to_dict() if self._active else None
@@ -328,6 +347,7 @@ class Session:
             normalized = spec.normalize({} if inputs is None else inputs)
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
+        self._last_used = time.monotonic()
         with self._lock:
             self._check_idle()
             index = len(self._records)
@@ -352,6 +372,7 @@ class Session:
                     self._revision += 1
 
             job.finish_done(commit)
+            self._evict()
 
         self._submit(job, task)
         if (not spec.heavy) if wait is None else wait:
@@ -414,6 +435,7 @@ class Session:
                     self._revision += 1
 
             job.finish_done(commit)
+            self._evict()
 
         self._submit(job, task)
         if wait:
@@ -441,6 +463,7 @@ class Session:
     def values(self, upto: str | None = None) -> dict[str, Any]:
         """The values of the done steps (up to and including ``upto``), by step name, in plan
         order; missing ones are recomputed on the session worker."""
+        self._last_used = time.monotonic()
         with self._lock:
             names = [r.name for r in self._records]
             if upto is not None and upto not in names:
@@ -617,7 +640,20 @@ class Session:
         with self._lock:
             if self._revision == revision and len(self._values) < n:
                 self._values = list(values)
+        if missing:
+            self._evict()
         return values
+
+    @property
+    def cached_step_count(self) -> int:
+        """How many of the done steps have their values in memory (for monitoring)."""
+        with self._lock:
+            return len(self._values)
+
+    def _drop_values(self) -> None:
+        with self._lock:
+            if self._active is None:
+                self._values = []
 
     def _persist_job(self, job: Job) -> None:
         if job.kind != "restore":

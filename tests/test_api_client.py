@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import jsonschema
 import pytest
 
 from app.api import ROUTES, ApiServer
@@ -179,3 +180,48 @@ def test_steps_listing_matches_registry(server):
         "resection_volume",
         "resection",
     ]
+
+
+def _check(doc: dict, template: str, method: str, r: Response) -> None:
+    """Validate a JSON response against the OpenAPI schema of its route and status."""
+    content = doc["paths"][template][method]["responses"][str(r.status)]["content"]
+    schema = content["application/json"]["schema"]
+    jsonschema.validate(r.json(), {**schema, "components": doc["components"]})
+
+
+def test_responses_match_their_openapi_schemas(server):
+    url, _ = server
+    client = Client(url)
+    doc = client.get("/api/openapi.json").json()
+    r = client.post("/api/sessions")
+    _check(doc, "/api/sessions", "post", r)
+    sid = r.json()["session_id"]
+    c = Client(url, r.json()["token"])
+    s = "/api/sessions/{session_id}"
+    r = c.post(f"/api/sessions/{sid}/steps/preop", {"element_volume_mm3": 141})
+    _check(doc, s + "/steps/preop", "post", r)
+    job_id = r.json()["job"]["job_id"]
+    for template, method in [
+        (s, "get"),
+        (s + "/plan", "get"),
+        (s + "/jobs", "get"),
+        (s + "/jobs/{job_id}", "get"),
+        (s + "/exports", "get"),
+        (s + "/results.json", "get"),
+    ]:
+        path = template.replace("{session_id}", sid).replace("{job_id}", job_id)
+        r = c.request(method.upper(), path)
+        assert r.status == 200, (path, r.body)
+        _check(doc, template, method, r)
+    r = c.put(f"/api/sessions/{sid}/plan", c.get(f"/api/sessions/{sid}/plan").json())
+    assert r.status == 202
+    _check(doc, s + "/plan", "put", r)
+    c.wait_job(sid, r.json()["job"]["job_id"])
+    r = c.post(f"/api/sessions/{sid}/undo")
+    _check(doc, s + "/undo", "post", r)
+    r = c.post(f"/api/sessions/{sid}/undo")
+    assert r.status == 409
+    content = doc["paths"][s + "/undo"]["post"]["responses"]["4XX"]["content"]
+    jsonschema.validate(
+        r.json(), {**content["application/json"]["schema"], "components": doc["components"]}
+    )

@@ -195,3 +195,17 @@ def test_events_reach_subscribers(manager):
     statuses = [e["job"]["status"] for e in seen if e["type"] == "job"]
     assert statuses[0] == "running" and statuses[-1] == "done"
     assert seen[-1]["state"]["steps"] == []
+
+
+def test_least_recently_used_sessions_drop_their_values(tmp_path):
+    store = Store(tmp_path)
+    m = SessionManager(store, max_cached_sessions=2)
+    sessions = [new_session(m) for _ in range(3)]
+    for s in sessions:
+        s.run_step("preop", STEPS[0]["inputs"])
+    assert [s.cached_step_count for s in sessions] == [0, 1, 1]
+    stl = sessions[1].export("preop", "surface", "stl")[0]
+    assert sessions[0].export("preop", "surface", "stl")[0] == stl  # recomputed on demand
+    assert [s.cached_step_count for s in sessions] == [1, 1, 0]
+    m.close()
+    store.close()
