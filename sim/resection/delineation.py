@@ -4,10 +4,10 @@ Paper ("Interactively defining a resection volume", Figure 3): the chain c(i) is
 upper centroid VUC and a lower centroid VLC by two polygonal cones, which together form a
 closed structure; every surface face enclosed by it is selected. Here the structure is
 
-* a band VA(i) = c(i) + b n0, VB(i) = c(i) - b n0 around the chain (n0: mean surface normal at
-  the chain points, b: band half-height),
+* a band VA(i) = c(i) + b n0, VB(i) = c(i) - b n0 around the chain (n0: normal of the chain's
+  best-fit plane, turned to the side the surface faces; b: band half-height),
 * the upper cone VUC-VA(i)-VA(i+1) and the lower cone VLC-VB(i+1)-VB(i), VUC/VLC = chain
-  centroid -/+ H n0,
+  centroid +/- H n0,
 
 and "enclosed" means the face centroid's generalised winding number is over 1/2. A point within
 the band (|height| < b) inside the chain's outline is enclosed whatever the outline's shape, and

@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from sim.intersections import segments_pierce_triangles
 from sim.resection.delineation import Selection
@@ -225,15 +226,68 @@ def _unique_edges(faces: np.ndarray) -> np.ndarray:
     return np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
 
 
-def _crossings(vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray) -> int:
-    """How many (edge, triangle) pairs, sharing no vertex, cross each other."""
-    seg, tri = vertices[edges], vertices[faces]
-    overlap = np.all(
-        (seg.min(axis=1)[:, None] <= tri.max(axis=1)[None])
-        & (seg.max(axis=1)[:, None] >= tri.min(axis=1)[None]),
-        axis=2,
+def _barycentric_grid(corners: int, m: int) -> np.ndarray:
+    """(G, corners) barycentric coordinates of a grid with ``m`` divisions per edge."""
+    if corners == 2:
+        t = np.arange(m + 1) / m
+        return np.stack([1.0 - t, t], axis=1)
+    i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+    keep = i + j <= m
+    a, b = i[keep] / m, j[keep] / m
+    return np.stack([1.0 - a - b, a, b], axis=1)
+
+
+def _near_pairs(big: np.ndarray, small: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) of large primitives ``big`` (B, c, 3) (segments or triangles) and
+    small ones ``small`` (S, d, 3) whose bounding boxes overlap. Broad phase: each large
+    primitive is covered by grid points no farther than ``step`` from any of its points, and
+    the small primitives within ``step`` + their half-size of those points come from k-d
+    trees."""
+    slo, shi = small.min(axis=1), small.max(axis=1)
+    reach = 0.5 * float(np.linalg.norm(shi - slo, axis=1).max())
+    step = max(4.0 * reach, 1e-12)
+    longest = np.max(np.linalg.norm(big - np.roll(big, 1, axis=1), axis=2), axis=1)
+    divisions = np.maximum(1, np.ceil(longest / step)).astype(np.int64)
+    samples, owner = [], []
+    for m in np.unique(divisions):
+        which = np.flatnonzero(divisions == m)
+        grid = _barycentric_grid(big.shape[1], int(m))
+        samples.append(np.einsum("gc,bci->bgi", grid, big[which]).reshape(-1, 3))
+        owner.append(np.repeat(which, len(grid)))
+    owner = np.concatenate(owner)
+    near = cKDTree(np.concatenate(samples)).sparse_distance_matrix(
+        cKDTree(0.5 * (slo + shi)), step + reach, output_type="ndarray"
     )
-    e, f = np.nonzero(overlap)
+    i, j = owner[near["i"]], near["j"].astype(np.int64)
+    key = np.unique(i * len(small) + j)
+    i, j = key // len(small), key % len(small)
+    blo, bhi = big.min(axis=1), big.max(axis=1)
+    keep = np.all((blo[i] <= shi[j]) & (bhi[i] >= slo[j]), axis=1)
+    return i[keep], j[keep]
+
+
+def _overlapping_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs of primitives ``a`` (A, c, 3) and ``b`` (B, d, 3) whose bounding boxes
+    overlap (brute force, for small sets)."""
+    alo, ahi, blo, bhi = a.min(axis=1), a.max(axis=1), b.min(axis=1), b.max(axis=1)
+    overlap = np.ones((len(a), len(b)), dtype=bool)
+    for k in range(3):
+        overlap &= alo[:, k, None] <= bhi[None, :, k]
+        overlap &= ahi[:, k, None] >= blo[None, :, k]
+    return np.nonzero(overlap)
+
+
+def _crossings(vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray, search: str) -> int:
+    """How many (edge, triangle) pairs, sharing no vertex, cross each other. ``search``: which
+    set holds the small primitives searched for with a k-d tree ('edges', 'faces'), or 'all'
+    for a brute-force box test."""
+    seg, tri = vertices[edges], vertices[faces]
+    if search == "edges":
+        f, e = _near_pairs(tri, seg)
+    elif search == "faces":
+        e, f = _near_pairs(seg, tri)
+    else:
+        e, f = _overlapping_pairs(seg, tri)
     shared = (faces[f] == edges[e, :1]).any(axis=1) | (faces[f] == edges[e, 1:]).any(axis=1)
     e, f = e[~shared], f[~shared]
     t = tri[f]
@@ -251,8 +305,11 @@ def _checked_volume(vertices: np.ndarray, faces: np.ndarray, walls_from: int) ->
             f"the resection volume is inside out or flat (signed volume {volume * 1e9:.3g} mm^3)"
         )
     walls, top = faces[walls_from:], faces[:walls_from]
-    crossings = _crossings(vertices, _unique_edges(faces), walls) + _crossings(
-        vertices, _unique_edges(walls), top
+    wall_edges = _unique_edges(walls)
+    crossings = (
+        _crossings(vertices, _unique_edges(top), walls, search="edges")
+        + _crossings(vertices, wall_edges, top, search="faces")
+        + _crossings(vertices, wall_edges, walls, search="all")
     )
     if crossings:
         raise InvalidVolumeError(
