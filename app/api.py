@@ -420,6 +420,10 @@ class ApiHandler(BaseHTTPRequestHandler):
             return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
         except UnicodeDecodeError:
             raise ApiError(400, "bad_json", "the request body is not UTF-8") from None
+        except RecursionError:
+            raise ApiError(
+                400, "bad_json", "the request body's JSON is nested too deeply"
+            ) from None
         except json.JSONDecodeError as exc:
             raise ApiError(400, "bad_json", f"the request body is not valid JSON: {exc}") from None
         except ValueError as exc:

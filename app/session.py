@@ -227,7 +227,10 @@ class SessionManager:
         with self._lock:
             sessions = list(self._sessions.values())
         for s in sessions:
-            s._close(timeout)
+            s._worker.stop()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for s in sessions:
+            s._worker.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
 
     def _evict_values(self) -> None:
         """Drop the cached values of idle sessions beyond the ``max_cached_sessions`` most
@@ -665,9 +668,6 @@ class Session:
                 self._active = None
             if job.kind == "restore":
                 self._jobs.pop(job.id, None)
-
-    def _close(self, timeout: float | None) -> None:
-        self._worker.close(timeout)
 
 
 def _record_dict(r: StepRecord) -> dict:

@@ -169,11 +169,20 @@ class SessionWorker:
                 self._thread.start()
 
     def close(self, timeout: float | None = None) -> None:
-        """Stop after the current job (queued jobs are cancelled)."""
+        """Stop after the current job (queued jobs are cancelled) and wait up to
+        ``timeout`` s for it."""
+        self.stop()
+        self.join(timeout)
+
+    def stop(self) -> None:
+        """Accept no more jobs; the thread ends after the current one."""
         with self._lock:
             self._closed = True
-            thread = self._thread
             self._queue.put(None)
+
+    def join(self, timeout: float | None = None) -> None:
+        with self._lock:
+            thread = self._thread
         if thread is not None:
             thread.join(timeout)
 
