@@ -1,0 +1,27 @@
+"""``glossplan serve`` refuses bad arguments and a data dir that another process uses, with
+a one-line error and exit status 2."""
+
+from __future__ import annotations
+
+from app.cli import main
+from app.store import Store
+
+
+def test_same_port_for_ui_and_api_is_refused(tmp_path, capsys):
+    assert main(["serve", "--port", "9000", "--api-port", "9000", "--data-dir", str(tmp_path)]) == 2
+    assert "must differ" in capsys.readouterr().err
+
+
+def test_port_out_of_range_is_refused(tmp_path, capsys):
+    assert main(["serve", "--api-port", "70000", "--data-dir", str(tmp_path)]) == 2
+    assert "0..65535" in capsys.readouterr().err
+
+
+def test_data_dir_in_use_is_refused(tmp_path, capsys):
+    store = Store(tmp_path)
+    try:
+        assert main(["serve", "--api-port", "0", "--data-dir", str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert "in use" in err and "Traceback" not in err
+    finally:
+        store.close()
