@@ -182,3 +182,18 @@ def test_selection_from_another_surface_is_refused(square):
     other = trimesh.creation.icosphere(subdivisions=2, radius=0.02)
     with pytest.raises(SelectionMismatchError):
         resection_volume(other, square)
+
+
+def test_fold_check_broad_phase_finds_the_same_crossings(box, square, monkeypatch):
+    import sim.resection.volume as volume_module
+
+    vol = resection_volume(box, square)
+    params = dragged_halfway(vol, 0, vol.halfway[0] + 0.01 * vol.normal)
+    counts = []
+    for limit in (10**12, 0):  # brute force everywhere, then the k-d tree broad phase
+        monkeypatch.setattr(volume_module, "_BRUTE_FORCE_PAIRS", limit)
+        with pytest.raises(InvalidVolumeError) as info:
+            resection_volume(box, square, params)
+        counts.append(int(str(info.value).split("(")[1].split()[0]))
+    assert counts[0] == counts[1] > 0
+    resection_volume(box, square)  # and the unfolded volume passes with the k-d tree

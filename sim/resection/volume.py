@@ -39,6 +39,7 @@ PARAMETER_RANGES: dict[str, tuple[float, float]] = {
 """Allowed closed ranges: depths, lift and offset length in m, the scale dimensionless. The
 halfway depth must also stay at least 0.5 mm above the apex (:data:`MIN_HALFWAY_TO_APEX`)."""
 MIN_HALFWAY_TO_APEX = 0.0005
+_BRUTE_FORCE_PAIRS = 300_000  # below this many (edge, triangle) pairs, test all boxes
 
 
 @dataclass(frozen=True, eq=False)
@@ -239,7 +240,8 @@ def _barycentric_grid(corners: int, m: int) -> np.ndarray:
 
 def _near_pairs(big: np.ndarray, small: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i, j) of large primitives ``big`` (B, c, 3) (segments or triangles) and
-    small ones ``small`` (S, d, 3) whose bounding boxes overlap. Broad phase: each large
+    small ones ``small`` (S, d, 3) that may touch: every pair sharing a point is included,
+    pairs with disjoint bounding boxes are not. Broad phase: each large
     primitive is covered by grid points no farther than ``step`` from any of its points, and
     the small primitives within ``step`` + their half-size of those points come from k-d
     trees."""
@@ -280,8 +282,10 @@ def _overlapping_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.nda
 def _crossings(vertices: np.ndarray, edges: np.ndarray, faces: np.ndarray, search: str) -> int:
     """How many (edge, triangle) pairs, sharing no vertex, cross each other. ``search``: which
     set holds the small primitives searched for with a k-d tree ('edges', 'faces'), or 'all'
-    for a brute-force box test."""
+    for a brute-force box test (also used whenever the sets are small)."""
     seg, tri = vertices[edges], vertices[faces]
+    if len(edges) * len(faces) <= _BRUTE_FORCE_PAIRS:
+        search = "all"
     if search == "edges":
         f, e = _near_pairs(tri, seg)
     elif search == "faces":
