@@ -228,3 +228,21 @@ def test_index_of_another_surface_is_refused(box):
     square = np.array([[-0.01, -0.01, 0.005], [0.01, -0.01, 0.005], [0.0, 0.01, 0.005]])
     with pytest.raises(SelectionMismatchError):
         delineate(box, square, other)
+
+
+def test_concave_region_of_the_tongue():
+    surface = preop_surface()
+    centre, _, face = trimesh.proximity.closest_point(surface, [[0.088, 0.011, 0.079]])
+    centre, normal = centre[0], surface.face_normals[face[0]]
+    mean_curvature = trimesh.curvature.discrete_mean_curvature_measure(surface, [centre], 0.004)
+    assert mean_curvature[0] < 0  # the groove between the lateral surface and the floor
+    u = np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    t = np.linspace(0.0, 2.0 * np.pi, 10, endpoint=False)
+    ring = centre + 0.006 * np.cos(t)[:, None] * u + 0.008 * np.sin(t)[:, None] * v
+    chain, _, _ = trimesh.proximity.closest_point(surface, ring)
+    sel = delineate(surface, chain)
+    assert patch_mesh(surface, sel).euler_number == 1
+    # the area of a 12 x 16 mm ellipse, give or take the jagged face border and the curvature
+    np.testing.assert_allclose(sel.area, np.pi * 0.006 * 0.008, rtol=0.15)
