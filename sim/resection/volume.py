@@ -92,7 +92,7 @@ def _range_message(name: str, value: float, lo: float, hi: float) -> str:
     return f"{label} must be in [{lo * 1e3:g}, {hi * 1e3:g}] mm, got {value * 1e3:.4g} mm"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ClosureLine:
     """The line along which the resection is closed: ``start``/``end`` (3,) m, through the
     area centre; ``plane_normal`` (3,) the normal of the suture plane (spanned by the line
