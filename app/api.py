@@ -311,6 +311,7 @@ class ApiServer(ThreadingHTTPServer):
 
 class ApiHandler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
+    timeout = 120  # s: idle keep-alive connections and stalled clients are dropped
     server_version = f"glossplan/{__version__}"
     server: ApiServer
 

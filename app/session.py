@@ -50,6 +50,7 @@ import hmac
 import io
 import json
 import logging
+import math
 import os
 import re
 import secrets
@@ -640,6 +641,13 @@ class Session:
             previous = {r.name: v for r, v in zip(records[:i], values, strict=True)}
             part = _SubProgress(progress, k / missing, (k + 1) / missing, records[i].name)
             values.append(spec.compute(records[i].inputs, previous, part))
+            if not _summaries_agree(spec.summarize(values[-1]), records[i].summary):
+                log.warning(
+                    "session %s: step '%s' recomputed from its recorded inputs differs from "
+                    "its saved summary (did the simulation code change?)",
+                    self.id,
+                    records[i].name,
+                )
         with self._lock:
             if self._revision == revision and len(self._values) < n:
                 self._values = list(values)
@@ -686,6 +694,22 @@ def _job_record_dict(rec: JobRecord) -> dict:
         "created": rec.created,
         "updated": rec.updated,
     }
+
+
+def _summaries_agree(a: dict, b: dict, rtol: float = 1e-6) -> bool:
+    """Same keys and values, numbers equal to ``rtol`` (recomputed floats may differ in the
+    last bits across machines)."""
+    fa, fb = dict(_flatten(a)), dict(_flatten(b))
+    if fa.keys() != fb.keys():
+        return False
+    for key, x in fa.items():
+        y = fb[key]
+        if isinstance(x, int | float) and isinstance(y, int | float):
+            if not math.isclose(x, y, rel_tol=rtol, abs_tol=1e-12):
+                return False
+        elif x != y:
+            return False
+    return True
 
 
 def _flatten(value: Any, prefix: str = ""):

@@ -139,7 +139,7 @@ def test_busy_while_a_heavy_step_runs(manager):
     m.close()
 
 
-def test_restart_recomputes_identical_values_and_reports_stale_jobs(tmp_path):
+def test_restart_recomputes_identical_values_and_reports_stale_jobs(tmp_path, caplog):
     store = Store(tmp_path)
     m = SessionManager(store)
     session_id, token = m.create()
@@ -174,6 +174,9 @@ def test_restart_recomputes_identical_values_and_reports_stale_jobs(tmp_path):
     for (a, f), data in files.items():
         step = {"fe_mesh": "preop", "selected_area": "delineation", "volume": "resection_volume"}
         assert s.export(step[a], a, f)[0] == data
+    # the recomputed values reproduce the saved summaries (no "differs" warning)
+    assert s.cached_step_count == 3
+    assert not [r for r in caplog.records if "differs" in r.getMessage()]
     with pytest.raises(NotFound):
         m.get(session_id, token[:-1] + ("A" if token[-1] != "A" else "B"))
     with pytest.raises(NotFound):
@@ -207,5 +210,26 @@ def test_least_recently_used_sessions_drop_their_values(tmp_path):
     stl = sessions[1].export("preop", "surface", "stl")[0]
     assert sessions[0].export("preop", "surface", "stl")[0] == stl  # recomputed on demand
     assert [s.cached_step_count for s in sessions] == [1, 1, 0]
+    m.close()
+    store.close()
+
+
+def test_recomputed_value_that_disagrees_with_its_summary_is_reported(tmp_path, caplog):
+    import sqlite3
+
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    session_id, token = m.create()
+    m.get(session_id, token).run_step("preop", STEPS[0]["inputs"])
+    m.close()
+    store.close()
+    with sqlite3.connect(tmp_path / "glossplan.sqlite3") as db:
+        summary = json.loads(db.execute("SELECT summary FROM steps").fetchone()[0])
+        summary["element_count"] += 1
+        db.execute("UPDATE steps SET summary=?", (json.dumps(summary),))
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    m.get(session_id, token).value("preop")
+    assert [r for r in caplog.records if "differs from its saved summary" in r.getMessage()]
     m.close()
     store.close()
