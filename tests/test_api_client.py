@@ -114,7 +114,9 @@ def api_server(data_dir: Path, **manager_options):
     store = Store(data_dir)
     manager = SessionManager(store, **manager_options)
     server = ApiServer(("127.0.0.1", 0), manager, sse_keepalive=0.2)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread = threading.Thread(
+        target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True
+    )
     thread.start()
     try:
         yield server.url, manager

@@ -1,19 +1,45 @@
-"""``glossplan serve``: the planning backend: the HTTP JSON API (``--api-port``) on one
-session manager and data directory. ``--port`` is the web UI's port.
+"""``glossplan serve``: the planner's servers on one session manager and data directory: the
+HTTP JSON API on ``--api-port`` and the web UI on ``--port``.
 
-Runs until interrupted (Ctrl-C or SIGTERM). Binds 127.0.0.1 unless ``--host`` says otherwise.
+Each server is started by a starter in :data:`STARTERS`: ``starter(manager, args) ->
+Service``. The web UI joins by adding its starter there. Runs until interrupted (Ctrl-C or
+SIGTERM); binds 127.0.0.1 unless ``--host`` says otherwise.
 """
 
 from __future__ import annotations
 
 import signal
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from app.cli import CliError
 
 
+@dataclass(frozen=True)
+class Service:
+    """A started server: its label and address (printed) and how to stop it."""
+
+    name: str
+    url: str
+    stop: Callable[[], None]
+
+
+def start_api_service(manager, args) -> Service:
+    from app.api import start_api
+
+    server, _ = start_api(manager, args.host, args.api_port)
+    return Service(
+        "API", f"{server.url}/api  (OpenAPI: {server.url}/api/openapi.json)", server.stop
+    )
+
+
+STARTERS: tuple[Callable, ...] = (start_api_service,)
+"""What ``serve`` starts, in order."""
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("serve", help="serve the planner: HTTP JSON API (and the web UI)")
+    p = sub.add_parser("serve", help="serve the planner: HTTP JSON API and web UI")
     p.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
@@ -34,7 +60,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from app.api import start_api
     from app.session import SessionManager
     from app.store import Store, StoreError
 
@@ -51,25 +76,27 @@ def run(args) -> int:
     manager = SessionManager(store)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    services: list[Service] = []
     try:
-        api, _ = start_api(manager, args.host, args.api_port)
-    except OSError as exc:
-        store.close()
-        raise CliError(f"cannot listen on {args.host}:{args.api_port}: {exc}") from None
-
-    print(f"glossplan data dir: {store.data_dir}", flush=True)
-    if store.recovered_jobs:
-        print(
-            f"glossplan: {store.recovered_jobs} job(s) of a previous run were interrupted",
-            flush=True,
-        )
-    print(f"glossplan API: {api.url}/api  (OpenAPI: {api.url}/api/openapi.json)", flush=True)
-    try:
+        for starter in STARTERS:
+            try:
+                services.append(starter(manager, args))
+            except OSError as exc:
+                raise CliError(f"cannot start the servers on {args.host}: {exc}") from None
+        print(f"glossplan data dir: {store.data_dir}", flush=True)
+        if store.recovered_jobs:
+            print(
+                f"glossplan: {store.recovered_jobs} job(s) of a previous run were interrupted",
+                flush=True,
+            )
+        for service in services:
+            print(f"glossplan {service.name}: {service.url}", flush=True)
         stop.wait()
     except KeyboardInterrupt:
         pass
     finally:
-        api.stop()
+        for service in reversed(services):
+            service.stop()
         manager.close()
         store.close()
     return 0
