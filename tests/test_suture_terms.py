@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sim.hexmesh import EmbeddedPoints, trilinear_weights
-from sim.suture.collision import WallContact
+from sim.suture.collision import WallContact, face_samples, sample_combinations
 from sim.suture.embedded import NodeCombination, differences, embedded_points
 from sim.suture.forces import PointForces
 from sim.suture.knots import Knots, closest_pairs
@@ -44,15 +44,15 @@ def _embedded(rng, hexes, count):
 
 
 def _fd_check(term, x, rng, step=1e-8):
-    f, K = term(x)
+    f, dfdx = term.forces(x)
     dx = rng.standard_normal(x.shape) * step
-    fp, _ = term(x + dx)
-    fm, _ = term(x - dx)
+    fp, _ = term.forces(x + dx)
+    fm, _ = term.forces(x - dx)
     df = (fp - fm) / 2
     np.testing.assert_allclose(
-        -(K @ dx.ravel()), df.ravel(), rtol=1e-5, atol=1e-6 * np.abs(df).max()
+        dfdx @ dx.ravel(), df.ravel(), rtol=1e-5, atol=1e-6 * np.abs(df).max()
     )
-    return f, K
+    return f, dfdx
 
 
 def test_point_forces_law_and_tangent():
@@ -67,10 +67,10 @@ def test_point_forces_law_and_tangent():
     _, fvec = term.point_forces(nodes)
     np.testing.assert_allclose(np.linalg.norm(fvec, axis=1), 0.2 * (1 - np.exp(-d / MM)), rtol=1e-9)
     np.testing.assert_allclose(np.einsum("pd,pd->p", fvec, u), np.linalg.norm(fvec, axis=1))
-    f, K = _fd_check(term, nodes, rng)
+    f, dfdx = _fd_check(term, nodes, rng)
     # nodal forces carry the total point force; the tangent is symmetric
     np.testing.assert_allclose(f.sum(axis=0), fvec.sum(axis=0), rtol=1e-12)
-    np.testing.assert_allclose((K - K.T).toarray(), 0, atol=1e-12 * abs(K).max())
+    np.testing.assert_allclose((dfdx - dfdx.T).toarray(), 0, atol=1e-12 * abs(dfdx).max())
     with pytest.raises(ValueError, match="decay"):
         PointForces(pts, q, magnitude=1.0, decay=0.0, node_count=len(nodes))
 
@@ -82,17 +82,17 @@ def test_knots_are_balanced_linear_springs():
     b = embedded_points(_embedded(rng, hexes, 4), hexes)
     knots = Knots(a, b, stiffness=50.0, node_count=len(nodes))
     x = nodes + rng.standard_normal(nodes.shape) * 0.1 * MM
-    f, K = _fd_check(knots, x, rng)
+    f, dfdx = _fd_check(knots, x, rng)
     np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-14)
     energy = 0.5 * 50.0 * np.sum(knots.lengths(x) ** 2)
-    np.testing.assert_allclose(0.5 * x.ravel() @ (K @ x.ravel()), energy, rtol=1e-9)
+    np.testing.assert_allclose(-0.5 * x.ravel() @ (dfdx @ x.ravel()), energy, rtol=1e-9)
     pairs = closest_pairs(np.array([[0, 0, 0], [1, 0, 0.0]]), np.array([[0, 0.1, 0], [5, 0, 0.0]]))
     np.testing.assert_array_equal(pairs, [[0, 0], [1, 0], [1, 1]])
 
 
 def _facing_plates(gap):
-    """Two square plates of 5 x 5 vertices facing each other across z; returns a contact term
-    on identity embeddings (each vertex its own node) and the positions."""
+    """Two square plates of 5 x 5 vertices facing each other across z, every vertex its own
+    node and its own contact sample; returns the contact term and the positions."""
     g = np.stack(np.meshgrid(np.arange(5), np.arange(5), indexing="ij"), -1).reshape(-1, 2) * MM
     lower = np.column_stack([g, np.zeros(25)])
     upper = np.column_stack([g, np.full(25, gap)])
@@ -104,14 +104,19 @@ def _facing_plates(gap):
         ]
     )
     tri_lower = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])  # normal +z
-    tri_upper = tri_lower[:, ::-1] + 25  # normal -z
+    faces = np.concatenate([tri_lower, tri_lower[:, ::-1] + 25])  # upper normal -z
     x = np.concatenate([lower, upper])
     ident = NodeCombination(np.arange(50)[:, None], np.ones((50, 1)))
+    face_of = np.array([np.flatnonzero((faces == v).any(axis=1))[0] for v in range(50)])
+    bary = (faces[face_of] == np.arange(50)[:, None]).astype(float)
+    samples = sample_combinations(ident, faces, face_of, bary)
+    side = np.where(np.arange(50) < 25, -1, 1)
     term = WallContact(
         ident,
-        np.concatenate([tri_lower, tri_upper]),
-        np.arange(25),
-        np.arange(25, 50),
+        faces,
+        samples,
+        face_of,
+        side,
         stiffness=100.0,
         thickness=0.1 * MM,
         reach=3 * MM,
@@ -122,10 +127,10 @@ def _facing_plates(gap):
 
 def test_wall_contact_pushes_walls_apart_and_balances():
     term, x = _facing_plates(gap=1 * MM)
-    f, _ = term(x)
+    f, _ = term.forces(x)
     np.testing.assert_allclose(f, 0)  # apart: no contact
     term, x = _facing_plates(gap=-0.2 * MM)  # interpenetrating by 0.2 mm
-    f, K = term(x)
+    f, dfdx = term.forces(x)
     np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-14)
     # every vertex is pushed back along its own side: lower down, upper up, by k (t - phi)
     # from both pairing directions
@@ -134,8 +139,8 @@ def test_wall_contact_pushes_walls_apart_and_balances():
     # tangent along the normal direction (normals unchanged by a rigid z shift of one plate)
     dx = np.zeros_like(x)
     dx[25:, 2] = 1e-6 * MM
-    f2, _ = term(x + dx)
-    np.testing.assert_allclose(f2 - f, -(K @ dx.ravel()).reshape(-1, 3), atol=1e-15)
+    f2, _ = term.forces(x + dx)
+    np.testing.assert_allclose(f2 - f, (dfdx @ dx.ravel()).reshape(-1, 3), atol=1e-15)
 
 
 def test_ring_targets_meet_on_the_plane():
@@ -168,3 +173,18 @@ def test_differences_reproduce_point_differences():
     np.testing.assert_allclose(
         d.values(nodes), ea.positions(hexes, nodes) - eb.positions(hexes, nodes)
     )
+
+
+def test_face_samples_cover_faces_at_spacing():
+    v = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0.0]]) * MM
+    f = np.array([[0, 1, 2]])
+    face, bary = face_samples(v, f, np.array([0]), spacing=1 * MM)
+    np.testing.assert_allclose(bary.sum(axis=1), 1)
+    pts = bary @ v
+    assert len(face) == 21  # longest edge 5 mm: 5 divisions, (5 + 1)(5 + 2) / 2 samples
+    # every point of the triangle is within one spacing of a sample
+    r = np.random.default_rng(3).random((200, 2))
+    r = np.where(r.sum(1, keepdims=True) > 1, 1 - r, r)
+    probe = v[0] + r[:, :1] * (v[1] - v[0]) + r[:, 1:] * (v[2] - v[0])
+    d = np.linalg.norm(probe[:, None] - pts[None], axis=2).min(axis=1)
+    assert d.max() < 1 * MM

@@ -4,9 +4,9 @@ by a hex mesh through trilinear embedding weights.
 A term acts on ``P`` vector quantities ``q_p = sum_m w[p, m] * x[n[p, m]]`` (an embedded point
 has 8 nodes and weights summing to one; the difference of two embedded points has 16 nodes
 and weights ``[w_a, -w_b]``). Given the generalised force ``f_p`` (P, 3) conjugate to ``q_p``
-and its stiffness ``k_p = -d f_p / d q_p`` (P, 3, 3), the nodal force is
-``F[n] = sum w f_p`` and the nodal stiffness ``K = -dF/dx`` has the blocks
-``K[n_a, n_b] = sum_p w_pa w_pb k_p``.
+and its derivative ``j_p = d f_p / d q_p`` (P, 3, 3), the nodal force is ``F[n] = sum w f_p``
+and its derivative ``dF/dx`` has the blocks ``dF/dx[n_a, n_b] = sum_p w_pa w_pb j_p``: the
+``(f, dfdx)`` pair of the solver's force-term protocol (:class:`sim.fem.loads.ForceTerm`).
 """
 
 from __future__ import annotations
@@ -56,10 +56,10 @@ def differences(a: NodeCombination, b: NodeCombination) -> NodeCombination:
 
 
 def scatter(
-    combo: NodeCombination, f: np.ndarray, k: np.ndarray, node_count: int
+    combo: NodeCombination, f: np.ndarray, j: np.ndarray, node_count: int
 ) -> tuple[np.ndarray, sp.csr_matrix]:
-    """Nodal force (N, 3) and stiffness ``-dF/dx`` (3N, 3N) csr of generalised forces ``f``
-    (P, 3) with stiffness blocks ``k`` (P, 3, 3) acting on ``combo``."""
+    """Nodal force (N, 3) and its derivative ``dF/dx`` (3N, 3N) csr of generalised forces
+    ``f`` (P, 3) with derivative blocks ``j = df/dq`` (P, 3, 3) acting on ``combo``."""
     n3 = 3 * node_count
     force = np.zeros((node_count, 3))
     if len(combo) == 0:
@@ -67,7 +67,7 @@ def scatter(
     w, n = combo.weights, combo.nodes
     np.add.at(force, n.ravel(), (w[:, :, None] * f[:, None, :]).reshape(-1, 3))
     ww = w[:, :, None] * w[:, None, :]  # (P, M, M)
-    vals = ww[:, :, :, None, None] * k[:, None, None, :, :]  # (P, M, M, 3, 3)
+    vals = ww[:, :, :, None, None] * j[:, None, None, :, :]  # (P, M, M, 3, 3)
     d = np.arange(3)
     rows = 3 * n[:, :, None, None, None] + d[None, None, None, :, None]
     cols = 3 * n[:, None, :, None, None] + d[None, None, None, None, :]

@@ -7,7 +7,7 @@ For a point at ``q`` with target ``t``, ``r = t - q``, ``d = |r|``::
 
 ``F`` (N) is the adjustable magnitude, reached far from the target; within the decay length
 ``l`` (m) the force falls off and vanishes at the target (near it the term is a spring of
-stiffness ``F / l``). The stiffness ``-df/dq = g I + g' d rhat rhat^T`` with
+stiffness ``F / l``). The derivative ``df/dq = -(g I + g' d rhat rhat^T)`` with
 ``g(d) = F (1 - exp(-d/l)) / d`` is exact.
 """
 
@@ -38,8 +38,8 @@ class PointForces:
     """Point forces at embedded points ``points`` (P quantities) towards ``targets`` (P, 3) m
     with magnitude ``magnitude`` N and decay length ``decay`` m. ``node_count`` is the FE mesh's.
 
-    Call with nodal positions ``x`` (N, 3) to get ``(f (N, 3) N, K (3N, 3N) csr N/m)`` with
-    ``K = -df/dx``.
+    ``forces(x)``: nodal positions ``x`` (N, 3) -> ``(f (N, 3) N, df/dx (3N, 3N) csr N/m)``
+    (the solver's :class:`sim.fem.loads.ForceTerm`).
     """
 
     points: NodeCombination
@@ -67,14 +67,14 @@ class PointForces:
         g, _ = _g_and_dg(d, self.magnitude, self.decay)
         return q, g[:, None] * r
 
-    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
         q = self.points.values(x)
         r = self.targets - q
         d = np.linalg.norm(r, axis=1)
         g, dg = _g_and_dg(d, self.magnitude, self.decay)
         rhat = r / np.where(d > 0, d, 1.0)[:, None]
         k = g[:, None, None] * np.eye(3) + dg[:, None, None] * rhat[:, :, None] * rhat[:, None, :]
-        return scatter(self.points, g[:, None] * r, k, self.node_count)
+        return scatter(self.points, g[:, None] * r, -k, self.node_count)
 
     def distances(self, x: np.ndarray) -> np.ndarray:
         """(P,) distance of each point from its target, m."""

@@ -31,7 +31,7 @@ def closest_pairs(points_a: np.ndarray, points_b: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class Knots:
     """Stiff springs of stiffness ``stiffness`` N/m between ``a`` and ``b`` (node combinations
-    of equal length). Call with ``x`` (N, 3) for ``(f (N, 3), K = -df/dx (3N, 3N) csr)``."""
+    of equal length). ``forces(x)``: ``x`` (N, 3) -> ``(f (N, 3), df/dx (3N, 3N) csr)``."""
 
     a: NodeCombination
     b: NodeCombination
@@ -48,8 +48,8 @@ class Knots:
         """(K,) current knot lengths, m."""
         return np.linalg.norm(self.a.values(x) - self.b.values(x), axis=1)
 
-    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
         combo = differences(self.a, self.b)
         q = combo.values(x)
-        k = np.broadcast_to(self.stiffness * np.eye(3), (len(combo), 3, 3))
-        return scatter(combo, -self.stiffness * q, k, self.node_count)
+        j = np.broadcast_to(-self.stiffness * np.eye(3), (len(combo), 3, 3))
+        return scatter(combo, -self.stiffness * q, j, self.node_count)
