@@ -775,6 +775,11 @@ def openapi(manager: SessionManager) -> dict:
 def start_api(manager: SessionManager, host: str, port: int) -> tuple[ApiServer, threading.Thread]:
     """Start the API server on a daemon thread; returns the server and its thread."""
     server = ApiServer((host, port), manager)
-    thread = threading.Thread(target=server.serve_forever, name="glossplan-api", daemon=True)
+    thread = threading.Thread(
+        target=server.serve_forever,
+        kwargs={"poll_interval": 0.1},
+        name="glossplan-api",
+        daemon=True,
+    )
     thread.start()
     return server, thread

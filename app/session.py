@@ -31,7 +31,9 @@ Events: ``{"type": "job", "job": {...}}`` on every status or progress change,
 ``{"type": "frame", "job_id": ..., "frame": {...}}`` for streamed frames, and
 ``{"type": "plan", "state": {...}}`` after a step is added, undone or replayed. Callbacks run on
 the emitting thread (usually the session worker): they must be quick (enqueue, don't compute)
-and must not block.
+and must not block; calls that wait for the worker (``run_step`` of a light step or with
+``wait=True``, ``replay(wait=True)``, ``value``/``values``/``export`` of an uncached step) raise
+:class:`Conflict` ``would_deadlock`` there.
 
 Rules: a plan is a prefix of the step order; a step runs only as the next one (else
 :class:`Conflict` ``step_out_of_order``); while a step or replay job is queued or running the
@@ -351,6 +353,9 @@ class Session:
             normalized = spec.normalize({} if inputs is None else inputs)
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
+        wait = (not spec.heavy) if wait is None else wait
+        if wait:
+            self._refuse_wait_on_worker()
         self._last_used = time.monotonic()
         with self._lock:
             self._check_idle()
@@ -379,7 +384,7 @@ class Session:
             self._evict()
 
         self._submit(job, task)
-        if (not spec.heavy) if wait is None else wait:
+        if wait:
             self._wait_or_raise(job)
         return job
 
@@ -403,6 +408,8 @@ class Session:
         order; atomic: if any step fails, the plan stays as it was. Steps equal to the
         current plan's (same name and inputs) reuse their cached values."""
         planned = validate_case(case, self._steps, self._case_schema)
+        if wait:
+            self._refuse_wait_on_worker()
         with self._lock:
             self._check_idle()
             job = self._new_job("replay", None, case)
@@ -475,6 +482,7 @@ class Session:
             n = len(names) if upto is None else names.index(upto) + 1
             if n <= len(self._values):
                 return dict(zip(names[:n], self._values[:n], strict=True))
+            self._refuse_wait_on_worker()
             job = Job(id=_new_id(), kind="restore", step=names[n - 1], inputs={})
             self._jobs[job.id] = job
             revision = self._revision
@@ -618,6 +626,14 @@ class Session:
                 if self._active is job:
                     self._active = None
             raise Conflict(str(exc), "closed") from None
+
+    def _refuse_wait_on_worker(self) -> None:
+        if self._worker.on_worker_thread():
+            raise Conflict(
+                "cannot wait for a job from inside a session event callback (it runs on the "
+                "session worker); pass wait=False or hand the work to another thread",
+                "would_deadlock",
+            )
 
     def _wait_or_raise(self, job: Job) -> None:
         job.wait()

@@ -6,6 +6,7 @@ request)::
     DATA_DIR/glossplan.sqlite3      the database (WAL journal: -wal and -shm files beside it)
     DATA_DIR/server.lock            held (flock) by the one process that uses the directory
     DATA_DIR/scratch/               temporary files of exporters that can only write files
+                                    (emptied when a store opens)
 
 Tables:
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -126,6 +128,8 @@ class Store:
             raise StoreError(
                 f"data directory {self.data_dir} is in use by another glossplan process"
             ) from None
+        for leftover in self.scratch_dir.iterdir():  # from a process that died mid-export
+            shutil.rmtree(leftover, ignore_errors=True)
         self._lock = threading.Lock()
         self._conn = sqlite3.connect(
             self.data_dir / DB_NAME, check_same_thread=False, isolation_level=None

@@ -157,6 +157,12 @@ class SessionWorker:
         with self._lock:
             return self._thread is not None
 
+    def on_worker_thread(self) -> bool:
+        """Whether the caller runs on this worker's thread (where waiting on a job of the
+        same worker would never end)."""
+        with self._lock:
+            return self._thread is threading.current_thread()
+
     def submit(self, job: Job, task: Task) -> None:
         with self._lock:
             if self._closed:

@@ -233,3 +233,25 @@ def test_recomputed_value_that_disagrees_with_its_summary_is_reported(tmp_path, 
     assert [r for r in caplog.records if "differs from its saved summary" in r.getMessage()]
     m.close()
     store.close()
+
+
+def test_waiting_inside_an_event_callback_is_refused_not_deadlocked(manager):
+    s = new_session(manager)
+    errors = []
+
+    def callback(event):
+        if event["type"] == "plan" and event["state"]["step_reached"] == "preop":
+            try:
+                s.run_step("delineation", STEPS[1]["inputs"])  # light: would wait
+            except Conflict as exc:
+                errors.append(exc.code)
+
+    s.subscribe(callback)
+    s.run_step("preop", STEPS[0]["inputs"])
+    deadline = time.monotonic() + 10
+    while not errors and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert errors == ["would_deadlock"]
+    state = s.state()
+    assert state["step_reached"] == "preop" and not state["busy"]
+    assert state["last_job"]["step"] == "preop"  # the refused call left no job behind
