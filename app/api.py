@@ -396,7 +396,7 @@ class ApiHandler(BaseHTTPRequestHandler):
                 "chunked request bodies are not accepted; send Content-Length",
             )
         raw_length = self.headers.get("Content-Length", "0").strip() or "0"
-        if not raw_length.isdigit():
+        if not (raw_length.isascii() and raw_length.isdigit()):
             self.close_connection = True
             raise ApiError(400, "bad_request", f"invalid Content-Length {raw_length!r}")
         length = int(raw_length)
@@ -459,7 +459,7 @@ class ApiHandler(BaseHTTPRequestHandler):
 
     def _discard_body(self) -> None:
         raw = self.headers.get("Content-Length", "0").strip() or "0"
-        length = int(raw) if raw.isdigit() else DRAIN_LIMIT_BYTES + 1
+        length = int(raw) if raw.isascii() and raw.isdigit() else DRAIN_LIMIT_BYTES + 1
         if "chunked" in self.headers.get("Transfer-Encoding", "").lower():
             length = DRAIN_LIMIT_BYTES + 1
         if length > DRAIN_LIMIT_BYTES:

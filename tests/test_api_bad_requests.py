@@ -199,3 +199,31 @@ def test_connection_stays_usable_after_refused_body(sessions):
     r = conn.getresponse()
     assert r.status == 200 and b"step_reached" in r.read()
     conn.close()
+
+
+def _raw(c: Client, request: bytes) -> bytes:
+    with socket.create_connection((c.host, c.port), timeout=10) as s:
+        s.sendall(request)
+        reply = b""
+        while chunk := s.recv(4096):
+            reply += chunk
+    return reply
+
+
+def test_invalid_content_length_is_a_400(sessions):
+    session_id, c = sessions["preop"]
+    before = _snapshot(c, session_id)
+    for value in (b"abc", b"-5", "\u00b2".encode("latin-1")):
+        reply = _raw(
+            c,
+            (
+                f"POST /api/sessions/{session_id}/steps/delineation HTTP/1.1\r\n"
+                f"Host: x\r\nAuthorization: Bearer {c.token}\r\n".encode()
+                + b"Content-Length: "
+                + value
+                + b"\r\n\r\n{}"
+            ),
+        )
+        assert reply.startswith(b"HTTP/1.1 400"), reply[:200]
+        assert b'"bad_request"' in reply and b"Content-Length" in reply
+    assert _snapshot(c, session_id) == before
