@@ -197,3 +197,22 @@ def test_fold_check_broad_phase_finds_the_same_crossings(box, square, monkeypatc
         counts.append(int(str(info.value).split("(")[1].split()[0]))
     assert counts[0] == counts[1] > 0
     resection_volume(box, square)  # and the unfolded volume passes with the k-d tree
+
+
+def test_depths_on_a_curved_area_are_measured_from_its_deepest_point():
+    radius, polar = 0.02, np.radians(40)
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    t = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    circle = radius * np.stack(
+        [np.sin(polar) * np.cos(t), np.sin(polar) * np.sin(t), np.full(24, np.cos(polar))], 1
+    )
+    sel = delineate(sphere, circle)
+    p = ResectionParams(apex_depth=0.006, halfway_depth=0.001, halfway_scale=1.0)
+    vol = resection_volume(sphere, sel, p)  # a shallow halfway plane: still a valid solid
+    deepest = sphere.vertices[np.unique(sphere.faces[sel.faces])][:, 2].min()
+    np.testing.assert_allclose(vol.base, [0, 0, deepest], atol=1e-12)
+    np.testing.assert_allclose(vol.apex, [0, 0, deepest - p.apex_depth], atol=1e-12)
+    np.testing.assert_allclose(vol.halfway[:, 2], deepest - p.halfway_depth, atol=1e-12)
+    assert deepest < radius * np.cos(polar) + 1e-12  # the convex cap's deepest points: its rim
+    mesh = vol.mesh()
+    assert mesh.is_watertight and mesh.volume > 0

@@ -1,13 +1,16 @@
 """The cone-like resection volume of a selected area (paper Figures 4 and 5).
 
 Frame: n = the selection's mean face normal, c = its area centroid; a border point's radial
-part r(i) = (Pv(i) - c) minus its component along n.
+part r(i) = (Pv(i) - c) minus its component along n. Depths are measured along -n from the
+base point b = c - h n, h the depth of the area's deepest vertex below c (b = c for a flat
+area; on a curved area, measuring from its deepest point keeps the halfway ring below the whole
+area, so shallow settings do not fold the walls into the top).
 
 * base ring: the border vertices Pv(i), lifted by ``lift`` along n so the walls cut cleanly
   through the surface just inside the border; the top is the selected patch itself, lifted the
   same way;
-* apex Pc = c - apex_depth n (moves only along n);
-* halfway ring Phw(i) = c - halfway_depth n + halfway_scale r(i) + offset(i): a plane parallel
+* apex Pc = b - apex_depth n, below the centre (moves only along n);
+* halfway ring Phw(i) = b - halfway_depth n + halfway_scale r(i) + offset(i): a plane parallel
   to the area, scaled about the axis. With scale 1/2 and depth apex_depth/2 the Phw(i) split
   the edges Pv(i)-Pc; a scale near 1 with a shallow halfway plane gives a round bowl, a small
   scale a pointed wedge; an elongated border gives an elongated volume.
@@ -44,8 +47,9 @@ _BRUTE_FORCE_PAIRS = 300_000  # below this many (edge, triangle) pairs, test all
 
 @dataclass(frozen=True, eq=False)
 class ResectionParams:
-    """Shape of the resection volume. ``apex_depth``, ``halfway_depth``, ``lift`` in m below
-    (above, for ``lift``) the area centre along the mean normal; ``halfway_scale`` the factor on
+    """Shape of the resection volume. ``apex_depth``, ``halfway_depth`` in m below the area's
+    base point (its centre moved down to its deepest vertex) along the mean normal, ``lift`` in
+    m above the surface; ``halfway_scale`` the factor on
     the halfway ring parallel to the area; ``halfway_offsets`` (k, 3) m, optional per-vertex
     displacements of Phw(i) (the UI's drags), k = the selection's border length."""
 
@@ -121,7 +125,8 @@ class ResectionVolume:
     (un-lifted), ``border_surface_vertices`` (k,) their surface vertex indices, ``halfway``
     (k, 3) Phw(i), ``apex`` (3,) Pc; ``ring_vertices``/``halfway_vertices`` (k,) and
     ``apex_vertex``: where the lifted ring, Phw(i) and Pc sit in ``vertices`` (UI drag handles).
-    ``centre``/``normal`` (3,): the frame. ``volume``: enclosed volume, m^3.
+    ``centre``/``normal`` (3,): the frame; ``base`` (3,): the point the depths are measured
+    from. ``volume``: enclosed volume, m^3.
     """
 
     vertices: np.ndarray
@@ -134,6 +139,7 @@ class ResectionVolume:
     halfway_vertices: np.ndarray
     apex_vertex: int
     centre: np.ndarray
+    base: np.ndarray
     normal: np.ndarray
     closure: ClosureLine
     params: ResectionParams
@@ -180,14 +186,15 @@ def resection_volume(
     pv = np.asarray(selection.border_points, dtype=float)
     rel = pv - c
     radial = rel - np.outer(rel @ n, n)
-    apex = c - params.apex_depth * n
-    halfway = c - params.halfway_depth * n + params.halfway_scale * radial
-    if params.halfway_offsets is not None:
-        halfway = halfway + params.halfway_offsets
-
     patch = np.asarray(surface.faces, dtype=np.int64)[selection.faces]
     used, local = np.unique(patch, return_inverse=True)
-    cap = np.asarray(surface.vertices, dtype=float)[used] + params.lift * n
+    area_points = np.asarray(surface.vertices, dtype=float)[used]
+    base = c + min(0.0, float(((area_points - c) @ n).min())) * n
+    apex = base - params.apex_depth * n
+    halfway = base - params.halfway_depth * n + params.halfway_scale * radial
+    if params.halfway_offsets is not None:
+        halfway = halfway + params.halfway_offsets
+    cap = area_points + params.lift * n
     ring = np.searchsorted(used, selection.border)
     m = len(used)
     hw = m + np.arange(k)
@@ -215,6 +222,7 @@ def resection_volume(
         halfway_vertices=readonly(hw),
         apex_vertex=int(tip),
         centre=readonly(c),
+        base=readonly(base),
         normal=readonly(n),
         closure=closure_line(pv, c, n),
         params=params,
@@ -326,7 +334,7 @@ def _checked_volume(vertices: np.ndarray, faces: np.ndarray, walls_from: int) ->
 def dragged_apex(volume: ResectionVolume, point: np.ndarray) -> ResectionParams:
     """Parameters with the apex moved to the projection of ``point`` (3,) onto the axis (the
     apex moves only along the normal). The result is range-checked by :func:`resection_volume`."""
-    depth = float((volume.centre - np.asarray(point, dtype=float)) @ volume.normal)
+    depth = float((volume.base - np.asarray(point, dtype=float)) @ volume.normal)
     return replace(volume.params, apex_depth=depth)
 
 
