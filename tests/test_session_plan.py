@@ -255,3 +255,27 @@ def test_waiting_inside_an_event_callback_is_refused_not_deadlocked(manager):
     state = s.state()
     assert state["step_reached"] == "preop" and not state["busy"]
     assert state["last_job"]["step"] == "preop"  # the refused call left no job behind
+
+
+def test_dragged_halfway_vertices_are_recorded_and_replayed(manager):
+    s = new_session(manager)
+    for step in STEPS[:3]:
+        s.run_step(step["step"], step["inputs"])
+    base = s.state()["steps"][2]["summary"]["volume_mm3"]
+    k = len(s.value("delineation").border)
+    normal = np.asarray(s.value("delineation").normal)
+    for offsets, grows in ((np.zeros((k, 3)), None), (np.tile(-1.0 * normal, (k, 1)), True)):
+        s.undo()
+        s.run_step(
+            "resection_volume", {**STEPS[2]["inputs"], "halfway_offsets_mm": offsets.tolist()}
+        )
+        volume = s.state()["steps"][2]["summary"]["volume_mm3"]
+        if grows is None:
+            np.testing.assert_allclose(volume, base, rtol=1e-12)
+        else:  # the halfway ring pushed 1 mm deeper: a larger volume
+            assert volume > base
+    plan = s.plan()
+    assert plan["steps"][2]["inputs"]["halfway_offsets_mm"] == np.tile(-normal, (k, 1)).tolist()
+    other = new_session(manager)
+    other.replay(plan, wait=True)
+    assert other.state()["steps"] == s.state()["steps"]
