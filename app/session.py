@@ -22,10 +22,20 @@ Python API (all methods are thread-safe)::
     session.plan()           # the plan as a case file (dict, cases/schema.json)
     job = session.replay(case)   # replace the plan by a case's steps (atomic; a Job)
     session.cancel(job_id)   # cooperative: the task stops at its next progress report
-    session.value("preop")   # the step's value (recomputed from the inputs if not cached)
-    session.export("preop", "surface", "stl")  -> (bytes, media type)
+    session.value("preop")   # the step's value (recomputed from the inputs if not cached;
+                             # that runs on the worker, after any job queued before it)
+    session.values()         # {step name: value} of every done step, in plan order
+    session.jobs(), session.job(job_id)   # job dicts; session.live_job(job_id) -> Job | None
+    session.exports()        # [{step, artifact, formats, description}]
+    session.export("preop", "surface", "stl")  -> (bytes, media type); files in mm
     session.results(), session.results_csv()
     unsubscribe = session.subscribe(callback)  # callback(event: dict) on the worker thread
+
+Errors are :class:`SessionError` subclasses with a stable ``code`` and the HTTP ``status`` the
+API answers with: :class:`NotFound` (404), :class:`Conflict` (409: ``busy``,
+``step_out_of_order``, ``nothing_to_undo``, ``job_finished``, ``would_deadlock``),
+:class:`InvalidInput` (422), :class:`JobFailed` (500, a bug). Their ``message`` is meant for
+people (a UI can show it as is).
 
 Events: ``{"type": "job", "job": {...}}`` on every status or progress change,
 ``{"type": "frame", "job_id": ..., "frame": {...}}`` for streamed frames, and
