@@ -684,7 +684,11 @@ def openapi(manager: SessionManager) -> dict:
             templates = [(route.template.replace("{step}", s.name), s) for s in manager.steps]
         for template, spec in templates:
             op: dict = {
-                "summary": route.summary if spec is None else f"{spec.title}: {route.summary}",
+                "summary": route.summary
+                if spec is None
+                else f"{spec.title}: run as the next plan step ("
+                + ("heavy: 202 with a job to follow" if spec.heavy else "light: 200 with the state")
+                + ")",
                 "operationId": route.handler if spec is None else f"run_step_{spec.name}",
                 "parameters": [
                     {"name": p, "in": "path", "required": True, "schema": {"type": "string"}}
