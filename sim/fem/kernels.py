@@ -1,0 +1,424 @@
+"""Warp kernels of the hex8 total-Lagrangian element (2x2x2 Gauss), and one launcher each.
+
+The point laws (``@wp.func``) mirror :mod:`sim.fem.material` line by line. One thread per
+element; element force vectors are atomically added to the nodal force array and element
+stiffness entries to the values of a CSR matrix whose pattern :mod:`sim.fem.assembly`
+computed once (``base[e, a, b] + stride[e, a] * i + j`` is the position of the entry for DOF
+i of local node a and DOF j of local node b; -1 skips the block).
+
+Element energy (Q1-P0, one pressure per element)::
+
+    Π_e = s_e ∫ W_dev(F) dV + s_e V_e κ/2 (θ_e-1)² + Σ_fibres ∫ W_f(λ̄) dV,   θ_e = v_e/V_e
+
+with s_e the element's stiffness scale. Forces are ∂Π/∂x (internal forces), the tangent
+∂²Π/∂x². All arithmetic is float64.
+
+Warp is initialised lazily (:func:`ensure_device`), not on import.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import warp as wp
+
+f64 = wp.float64
+_lock = threading.Lock()
+_ready: set[str] = set()
+wp.set_module_options({"max_unroll": 1, "enable_backward": False})
+mat83d = wp.types.matrix(shape=(8, 3), dtype=f64)
+mat2424d = wp.types.matrix(shape=(24, 24), dtype=f64)
+
+
+def default_device() -> str:
+    """The Warp device used when none is given: ``$GLOSSPLAN_DEVICE`` or ``"cpu"``."""
+    return os.environ.get("GLOSSPLAN_DEVICE", "cpu")
+
+
+def ensure_device(device: str | None) -> str:
+    """Initialise Warp and load (compile on first use) this module's kernels for ``device``."""
+    device = device or default_device()
+    if device in _ready:
+        return device
+    with _lock:
+        if device not in _ready:
+            wp.init()
+            if not wp.is_device_available(wp.get_device(device)):
+                raise ValueError(f"Warp device {device!r} is not available")
+            wp.load_module(device=device)
+            _ready.add(device)
+    return device
+
+
+@wp.struct
+class MaterialParams:
+    c10: f64
+    c01: f64
+    c11: f64
+    c20: f64
+    c02: f64
+    kappa: f64
+    lambda_opt: f64
+    lambda_max: f64
+    p1: f64
+    p2: f64
+
+
+@wp.func
+def mr_stress(F: wp.mat33d, m: MaterialParams):
+    """Deviatoric Mooney-Rivlin PK1 stress dW/dF."""
+    J = wp.determinant(F)
+    g = wp.transpose(wp.inverse(F))
+    C = wp.transpose(F) * F
+    I1 = wp.trace(C)
+    I2 = f64(0.5) * (I1 * I1 - wp.ddot(C, C))
+    j23 = wp.pow(J, f64(-2.0) / f64(3.0))
+    j43 = j23 * j23
+    dI2 = f64(2.0) * (I1 * F - F * C)
+    d1 = j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * I1 * g)
+    d2 = j43 * (dI2 - (f64(4.0) / f64(3.0)) * I2 * g)
+    a = j23 * I1 - f64(3.0)
+    b = j43 * I2 - f64(3.0)
+    w1 = m.c10 + m.c11 * b + f64(2.0) * m.c20 * a
+    w2 = m.c01 + m.c11 * a + f64(2.0) * m.c02 * b
+    return w1 * d1 + w2 * d2
+
+
+@wp.func
+def mr_stress_derivative(F: wp.mat33d, H: wp.mat33d, m: MaterialParams):
+    """Directional derivative dP[H] of :func:`mr_stress`."""
+    J = wp.determinant(F)
+    g = wp.transpose(wp.inverse(F))
+    C = wp.transpose(F) * F
+    I1 = wp.trace(C)
+    I2 = f64(0.5) * (I1 * I1 - wp.ddot(C, C))
+    j23 = wp.pow(J, f64(-2.0) / f64(3.0))
+    j43 = j23 * j23
+    dI2 = f64(2.0) * (I1 * F - F * C)
+    d1 = j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * I1 * g)
+    d2 = j43 * (dI2 - (f64(4.0) / f64(3.0)) * I2 * g)
+    a = j23 * I1 - f64(3.0)
+    b = j43 * I2 - f64(3.0)
+    w1 = m.c10 + m.c11 * b + f64(2.0) * m.c20 * a
+    w2 = m.c01 + m.c11 * a + f64(2.0) * m.c02 * b
+    Ht = wp.transpose(H)
+    jh = wp.ddot(g, H)
+    dg = -(g * Ht * g)
+    FH = wp.ddot(F, H)
+    d2I2 = f64(2.0) * (f64(2.0) * FH * F + I1 * H - H * C - F * Ht * F - F * wp.transpose(F) * H)
+    dd1 = -(f64(2.0) / f64(3.0)) * jh * d1 + j23 * (
+        f64(2.0) * H - (f64(4.0) / f64(3.0)) * FH * g - (f64(2.0) / f64(3.0)) * I1 * dg
+    )
+    dd2 = -(f64(4.0) / f64(3.0)) * jh * d2 + j43 * (
+        d2I2 - (f64(4.0) / f64(3.0)) * wp.ddot(dI2, H) * g - (f64(4.0) / f64(3.0)) * I2 * dg
+    )
+    h1 = wp.ddot(d1, H)
+    h2 = wp.ddot(d2, H)
+    dw1 = f64(2.0) * m.c20 * h1 + m.c11 * h2
+    dw2 = m.c11 * h1 + f64(2.0) * m.c02 * h2
+    return dw1 * d1 + w1 * dd1 + dw2 * d2 + w2 * dd2
+
+
+@wp.func
+def blemker_active(r: f64):
+    """Active force-length curve fa(r); returns (fa, dfa/dr)."""
+    fa = f64(0.0)
+    dfa = f64(0.0)
+    if r >= f64(0.4) and r <= f64(0.6):
+        fa = f64(9.0) * (r - f64(0.4)) * (r - f64(0.4))
+        dfa = f64(18.0) * (r - f64(0.4))
+    elif r > f64(0.6) and r < f64(1.4):
+        fa = f64(1.0) - f64(4.0) * (r - f64(1.0)) * (r - f64(1.0))
+        dfa = f64(-8.0) * (r - f64(1.0))
+    elif r >= f64(1.4) and r <= f64(1.6):
+        fa = f64(9.0) * (r - f64(1.6)) * (r - f64(1.6))
+        dfa = f64(18.0) * (r - f64(1.6))
+    return wp.vec2d(fa, dfa)
+
+
+@wp.func
+def blemker_passive(r: f64, m: MaterialParams):
+    """Passive curve fp(r) with its C¹ linear continuation past λmax/λopt; (fp, dfp/dr)."""
+    rmax = m.lambda_max / m.lambda_opt
+    fp = f64(0.0)
+    dfp = f64(0.0)
+    if r > f64(1.0) and r <= rmax:
+        ex = wp.exp(m.p2 * (r - f64(1.0)))
+        fp = m.p1 * (ex - f64(1.0))
+        dfp = m.p1 * m.p2 * ex
+    elif r > rmax:
+        emax = wp.exp(m.p2 * (rmax - f64(1.0)))
+        fp = m.p1 * (emax - f64(1.0)) + m.p1 * m.p2 * emax * (r - rmax)
+        dfp = m.p1 * m.p2 * emax
+    return wp.vec2d(fp, dfp)
+
+
+@wp.func
+def fibre_force(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams):
+    """Blemker fibre: returns (f, df/dλ̄) with f = σmax (u fa(r) + fp(r)) / λopt."""
+    J = wp.determinant(F)
+    lam = wp.length(F * a0)
+    lb = wp.pow(J, f64(-1.0) / f64(3.0)) * lam
+    r = lb / m.lambda_opt
+    act = blemker_active(r)
+    pas = blemker_passive(r, m)
+    f = smax * (u * act[0] + pas[0]) / m.lambda_opt
+    df = smax * (u * act[1] + pas[1]) / (m.lambda_opt * m.lambda_opt)
+    return wp.vec2d(f, df)
+
+
+@wp.func
+def stretch_gradient(F: wp.mat33d, a0: wp.vec3d):
+    """dλ̄/dF = J^(-1/3) a⊗a0 - (λ̄/3) F^-T for λ̄ = |F a0| J^(-1/3)."""
+    J = wp.determinant(F)
+    g = wp.transpose(wp.inverse(F))
+    fa0 = F * a0
+    lam = wp.length(fa0)
+    j13 = wp.pow(J, f64(-1.0) / f64(3.0))
+    a = fa0 / lam
+    return j13 * wp.outer(a, a0) - (j13 * lam / f64(3.0)) * g
+
+
+@wp.func
+def fibre_stress_derivative(F: wp.mat33d, H: wp.mat33d, a0: wp.vec3d, f: f64, df: f64):
+    """Directional derivative of the fibre PK1 stress f(λ̄) dλ̄/dF, given f and df/dλ̄."""
+    J = wp.determinant(F)
+    g = wp.transpose(wp.inverse(F))
+    fa0 = F * a0
+    lam = wp.length(fa0)
+    j13 = wp.pow(J, f64(-1.0) / f64(3.0))
+    lb = j13 * lam
+    a = fa0 / lam
+    aa0 = wp.outer(a, a0)
+    dlb = j13 * aa0 - (lb / f64(3.0)) * g
+    jh = wp.ddot(g, H)
+    dg = -(g * wp.transpose(H) * g)
+    ha0 = H * a0
+    da = (ha0 - a * wp.dot(a, ha0)) / lam
+    hl = wp.ddot(dlb, H)
+    ddlb = (
+        -(jh * j13 / f64(3.0)) * aa0
+        + j13 * wp.outer(da, a0)
+        - (hl / f64(3.0)) * g
+        - (lb / f64(3.0)) * dg
+    )
+    return (df * hl) * dlb + f * ddlb
+
+
+@wp.struct
+class HexArrays:
+    """Mesh data on a device: hexes (E, 8), reference shape gradients ∇N (E, 8q, 8n),
+    Gauss weights x det(dX/dr) (E, 8q), rest volumes (E,), CSR scatter base (E, 8, 8) and
+    row stride (E, 8)."""
+
+    nodes: wp.array2d(dtype=wp.int32)
+    grads: wp.array3d(dtype=wp.vec3d)
+    wdv: wp.array2d(dtype=f64)
+    vol0: wp.array(dtype=f64)
+    base: wp.array3d(dtype=wp.int32)
+    stride: wp.array2d(dtype=wp.int32)
+
+
+@wp.struct
+class ModelArrays:
+    """Per-element stiffness scale (E,) and fibre entries sorted by element: entries
+    start[e]..start[e+1]-1 belong to element e; unit rest direction, excitation, σmax."""
+
+    scale: wp.array(dtype=f64)
+    start: wp.array(dtype=wp.int32)
+    direction: wp.array(dtype=wp.vec3d)
+    excitation: wp.array(dtype=f64)
+    sigma_max: wp.array(dtype=f64)
+    u_scale: f64
+
+
+@wp.func
+def gauss_F(x: wp.array(dtype=wp.vec3d), h: HexArrays, e: int, q: int):
+    """Deformation gradient F = Σ_a x_a ⊗ ∇N_a at Gauss point q of element e."""
+    F = wp.mat33d()
+    for a in range(8):
+        F += wp.outer(x[h.nodes[e, a]], h.grads[e, q, a])
+    return F
+
+
+@wp.func
+def element_volume_ratio(x: wp.array(dtype=wp.vec3d), h: HexArrays, e: int):
+    """Returns (θ_e = v_e/V_e, min over Gauss points of det F)."""
+    v = f64(0.0)
+    jmin = f64(1.0e30)
+    for q in range(8):
+        J = wp.determinant(gauss_F(x, h, e, q))
+        v += h.wdv[e, q] * J
+        jmin = wp.min(jmin, J)
+    return wp.vec2d(v / h.vol0[e], jmin)
+
+
+@wp.func
+def gauss_stress(F: wp.mat33d, p: f64, e: int, m: MaterialParams, d: ModelArrays):
+    """Total PK1 stress at a Gauss point: s P_mr + p J F^-T + Σ fibre stresses."""
+    J = wp.determinant(F)
+    P = d.scale[e] * mr_stress(F, m) + (p * J) * wp.transpose(wp.inverse(F))
+    for k in range(d.start[e], d.start[e + 1]):
+        ff = fibre_force(F, d.direction[k], d.u_scale * d.excitation[k], d.sigma_max[k], m)
+        P += ff[0] * stretch_gradient(F, d.direction[k])
+    return P
+
+
+@wp.kernel(enable_backward=False)
+def forces_kernel(
+    x: wp.array(dtype=wp.vec3d),
+    h: HexArrays,
+    m: MaterialParams,
+    d: ModelArrays,
+    f_out: wp.array(dtype=wp.vec3d),
+    theta_out: wp.array(dtype=f64),
+    jmin_out: wp.array(dtype=f64),
+):
+    e = wp.tid()
+    tj = element_volume_ratio(x, h, e)
+    theta_out[e] = tj[0]
+    jmin_out[e] = tj[1]
+    if tj[1] <= f64(0.0):
+        return
+    p = d.scale[e] * m.kappa * (tj[0] - f64(1.0))
+    fe = mat83d()
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        P = h.wdv[e, q] * gauss_stress(F, p, e, m, d)
+        for a in range(8):
+            fe[a] = fe[a] + P * h.grads[e, q, a]
+    for a in range(8):
+        wp.atomic_add(f_out, h.nodes[e, a], fe[a])
+
+
+@wp.kernel(enable_backward=False)
+def tangent_kernel(
+    x: wp.array(dtype=wp.vec3d),
+    h: HexArrays,
+    m: MaterialParams,
+    d: ModelArrays,
+    k_out: wp.array(dtype=f64),
+):
+    e = wp.tid()
+    tj = element_volume_ratio(x, h, e)
+    if tj[1] <= f64(0.0):
+        return
+    s = d.scale[e]
+    p = s * m.kappa * (tj[0] - f64(1.0))
+    eye = wp.identity(n=3, dtype=f64)
+    # volumetric part: (sκ/V) dv⊗dv + p d²v with dv/dx_a = Σ_q w J F^-T ∇N_a
+    bv = mat83d()
+    Ke = mat2424d()
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        w = h.wdv[e, q]
+        J = wp.determinant(F)
+        g = wp.transpose(wp.inverse(F))
+        sg = mat83d()
+        for a in range(8):
+            sg[a] = g * h.grads[e, q, a]  # spatial gradients ∇x N_a
+            bv[a] = bv[a] + (w * J) * sg[a]
+        wpj = w * p * J
+        for b in range(8):
+            gb = h.grads[e, q, b]
+            for j in range(3):
+                H = wp.outer(eye[j], gb)
+                dP = s * mr_stress_derivative(F, H, m)
+                for k in range(d.start[e], d.start[e + 1]):
+                    uk = d.u_scale * d.excitation[k]
+                    ff = fibre_force(F, d.direction[k], uk, d.sigma_max[k], m)
+                    dP += fibre_stress_derivative(F, H, d.direction[k], ff[0], ff[1])
+                for a in range(8):
+                    col = w * (dP * h.grads[e, q, a])
+                    for i in range(3):
+                        Ke[3 * a + i, 3 * b + j] += col[i] + wpj * (
+                            sg[a, i] * sg[b, j] - sg[b, i] * sg[a, j]
+                        )
+    kv = s * m.kappa / h.vol0[e]
+    for a in range(8):
+        for b in range(8):
+            pos = h.base[e, a, b]
+            if pos >= 0:
+                st = h.stride[e, a]
+                for i in range(3):
+                    for j in range(3):
+                        val = Ke[3 * a + i, 3 * b + j] + kv * bv[a, i] * bv[b, j]
+                        wp.atomic_add(k_out, pos + st * i + j, val)
+
+
+@wp.kernel(enable_backward=False)
+def fibre_unit_forces_kernel(
+    x: wp.array(dtype=wp.vec3d),
+    h: HexArrays,
+    m: MaterialParams,
+    element: wp.array(dtype=wp.int32),
+    direction: wp.array(dtype=wp.vec3d),
+    sigma_max: wp.array(dtype=f64),
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    k = wp.tid()
+    e = element[k]
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        if wp.determinant(F) > f64(0.0):
+            lb = wp.pow(wp.determinant(F), f64(-1.0) / f64(3.0)) * wp.length(F * direction[k])
+            fa = blemker_active(lb / m.lambda_opt)[0] * sigma_max[k] / m.lambda_opt
+            P = (h.wdv[e, q] * fa) * stretch_gradient(F, direction[k])
+            for a in range(8):
+                out[k, a] = out[k, a] - P * h.grads[e, q, a]
+
+
+def material_params(law, blemker) -> MaterialParams:
+    """The :class:`MaterialParams` struct for a MooneyRivlin law and BlemkerParams."""
+    m = MaterialParams()
+    m.c10, m.c01, m.c11, m.c20, m.c02 = (f64(c) for c in law.coefficients)
+    m.kappa = f64(law.kappa)
+    m.lambda_opt = f64(blemker.lambda_opt)
+    m.lambda_max = f64(blemker.lambda_max)
+    m.p1 = f64(blemker.p1)
+    m.p2 = f64(blemker.p2)
+    return m
+
+
+def launch_forces(x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, device: str):
+    """Internal forces (N, 3), volume ratios θ (E,) and min det F (E,) as NumPy arrays."""
+    n_el = h.nodes.shape[0]
+    f = wp.zeros(x.shape[0], dtype=wp.vec3d, device=device)
+    theta = wp.zeros(n_el, dtype=f64, device=device)
+    jmin = wp.zeros(n_el, dtype=f64, device=device)
+    wp.launch(forces_kernel, dim=n_el, inputs=[x, h, m, d], outputs=[f, theta, jmin], device=device)
+    return f.numpy(), theta.numpy(), jmin.numpy()
+
+
+def launch_tangent(
+    x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, nnz: int, device: str
+) -> np.ndarray:
+    """(nnz,) CSR values of the tangent stiffness on the pattern that ``h.base`` encodes."""
+    k = wp.zeros(nnz, dtype=f64, device=device)
+    wp.launch(tangent_kernel, dim=h.nodes.shape[0], inputs=[x, h, m, d], outputs=[k], device=device)
+    return k.numpy()
+
+
+def launch_fibre_unit_forces(
+    x: wp.array,
+    h: HexArrays,
+    m: MaterialParams,
+    element: wp.array,
+    direction: wp.array,
+    sigma_max: wp.array,
+    device: str,
+) -> np.ndarray:
+    """(M, 8, 3): nodal force each fibre entry's active stress exerts per unit excitation."""
+    count = element.shape[0]
+    out = wp.zeros((count, 8), dtype=wp.vec3d, device=device)
+    if count:
+        wp.launch(
+            fibre_unit_forces_kernel,
+            dim=count,
+            inputs=[x, h, m, element, direction, sigma_max],
+            outputs=[out],
+            device=device,
+        )
+    return out.numpy().reshape(count, 8, 3)

@@ -1,0 +1,268 @@
+"""Quasi-static equilibrium by Newton's method with line search and load continuation.
+
+The solver first tries the full load (λ = 1). If Newton fails (no descent along the Newton
+direction, an inverted element, or too many iterations), it restarts from the last converged
+state with half the load increment, doubling the increment again after each success. When
+the increment falls below ``min_load_step`` it raises :class:`StaticSolveError` (or returns
+an unconverged result with ``raise_on_failure=False``).
+
+Convergence: ‖R‖ <= rtol · max(‖R(x0; λ=1)‖, ‖f_gravity‖) + atol, the 2-norm over the free
+DOFs, in newtons.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.fem.assembly import Evaluator
+from sim.fem.equilibrium import EquilibriumSystem
+from sim.fem.linear import SingularMatrixError, SparseFactor
+from sim.fem.loads import Loads
+from sim.fem.model import FEModel
+
+
+class StaticSolveError(RuntimeError):
+    """Newton's method could not find equilibrium; ``load_factor`` is the largest load
+    fraction reached, ``residual_norms`` the history."""
+
+    def __init__(self, message: str, load_factor: float, residual_norms: tuple[float, ...]):
+        super().__init__(message)
+        self.load_factor = load_factor
+        self.residual_norms = residual_norms
+
+
+class TangentSolver:
+    """Solves with the tangent K = ∂R/∂x at a converged state (factorised on first use).
+
+    For a parameter p that changes the applied force by g = ∂f/∂p ((3N,) or (N, 3)),
+    dx/dp = ``solve(g)``; e.g. fibre excitations: g = column k of
+    :func:`sim.fem.assembly.fibre_force_matrix`. Rows of fixed DOFs are zero. Thread-safe.
+    """
+
+    def __init__(self, system: EquilibriumSystem, x: np.ndarray) -> None:
+        self._system = system
+        self._x = x
+        self._factor: SparseFactor | None = None
+        self._lock = threading.Lock()
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """K^-1 rhs for rhs (3N,), (3N, k) or (N, 3); the result has the shape of rhs."""
+        rhs = np.asarray(rhs, dtype=float)
+        n = self._system.disc.dof_count
+        if rhs.size % n or not (rhs.shape[0] == n or rhs.shape == (n // 3, 3)):
+            raise ValueError(f"right-hand side must be (3N,), (3N, k) or (N, 3); got {rhs.shape}")
+        flat = rhs.reshape(n, -1)
+        free = self._system.disc.free_dofs
+        with self._lock:
+            if self._factor is None:
+                K, sym = self._system.tangent(self._x, 1.0)
+                factor = SparseFactor(symmetric=sym)
+                factor.factorize(K)
+                self._factor = factor
+            out = self._factor.solve(np.where(free[:, None], flat, 0.0))
+        out[~free] = 0.0
+        return out.reshape(rhs.shape)
+
+    def release(self) -> None:
+        with self._lock:
+            if self._factor is not None:
+                self._factor.release()
+                self._factor = None
+
+
+@dataclass(frozen=True)
+class StaticResult:
+    """A static equilibrium. ``x`` (N, 3) m; ``volume_ratio`` (E,) θ = v/V per element;
+    ``iterations``: Newton iterations over all load steps; ``residual_norms``: ‖R‖ (N) after
+    each iteration (the first entry is the initial residual); ``load_factors``: the λ of each
+    converged load step; ``tangent``: solves with the tangent at ``x`` (sensitivities)."""
+
+    x: np.ndarray
+    converged: bool
+    iterations: int
+    residual_norms: tuple[float, ...]
+    load_factors: tuple[float, ...]
+    tolerance: float
+    volume_ratio: np.ndarray
+    tangent: TangentSolver = field(repr=False, compare=False)
+
+    def solve_tangent(self, rhs: np.ndarray) -> np.ndarray:
+        """K^-1 rhs with K the tangent at ``x``: see :class:`TangentSolver`."""
+        return self.tangent.solve(rhs)
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """Newton settings.
+
+    ``rtol``/``atol``: residual tolerance (see module docstring); ``max_iterations`` per load
+    step; ``min_load_step``: smallest load increment before giving up; ``line_search_steps``:
+    most residual evaluations per line search; ``reuse_ratio``: the tangent factorisation is
+    kept for the next iteration when the last full step reduced ‖R‖ by at least this factor
+    (a fresh tangent is taken as soon as a reused one makes poor progress).
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-12
+    max_iterations: int = 25
+    min_load_step: float = 1.0 / 256.0
+    line_search_steps: int = 8
+    reuse_ratio: float = 0.1
+
+
+def line_search(residual, x, dx, r0, norm, steps, eta=0.25):
+    """Step length α along dx by an energy line search that needs only residuals: find a
+    zero of s(α) = dx·R(x + α dx), the derivative of the potential energy along the line,
+    to |s(α)| <= η |s(0)| by Illinois bracketing, starting at α = 1; α is halved towards
+    the last admissible point where an element inverts. Returns (α, R, ‖R‖), or None when
+    dx is not a descent direction."""
+    s0 = float(np.vdot(dx, r0))
+    if not s0 < 0.0:
+        return None
+    lo, s_lo = 0.0, s0
+    hi, s_hi = None, None
+    alpha, best, side = 1.0, None, 0
+    for _ in range(steps):
+        r, valid = residual(x + alpha * dx)
+        if not valid:
+            hi, s_hi = alpha, None
+            alpha = 0.5 * (lo + alpha)
+            continue
+        s = float(np.vdot(dx, r))
+        if best is None or abs(s) < best[3]:
+            best = (alpha, r, norm(r), abs(s))
+        if abs(s) <= eta * abs(s0):
+            break
+        if s < 0.0:
+            lo, s_lo = alpha, s
+            if side == -1 and s_hi is not None:
+                s_hi *= 0.5
+            side = -1
+        else:
+            hi, s_hi = alpha, s
+            if side == 1:
+                s_lo *= 0.5
+            side = 1
+        if hi is None:
+            alpha = 2.0 * alpha  # still descending at the far end: extend the line
+        elif s_hi is None:
+            alpha = 0.5 * (lo + hi)
+        else:
+            alpha = lo + (hi - lo) * s_lo / (s_lo - s_hi)
+    if best is None:
+        return None
+    return best[:3]
+
+
+def newton(system, x, lam, tol, factor, opts, norms, jacobian=None, residual=None):
+    """Newton iterations at load factor λ from x. Returns (x, converged, iterations).
+
+    ``residual(x) -> (R, valid)`` and ``jacobian(x) -> (K, symmetric)`` default to the static
+    system's; the dynamic solver passes its own. ``norms`` receives ‖R‖ per iteration.
+    ``factor`` (a :class:`SparseFactor`) is refreshed with the tangent whenever needed; on
+    entry it may hold a factorisation to reuse (``factor.current`` True).
+    """
+    residual = residual or (lambda y: system.residual(y, lam)[:2])
+    jacobian = jacobian or (lambda y: system.tangent(y, lam))
+    r, valid = residual(x)
+    if not valid:
+        return x, False, 0
+    rn = system.norm(r)
+    norms.append(rn)
+    fresh = False
+    for it in range(1, opts.max_iterations + 1):
+        if rn <= tol:
+            return x, True, it - 1
+        if not factor.reusable:
+            K, sym = jacobian(x)
+            try:
+                factor.factorize(K, symmetric=sym)
+            except SingularMatrixError:
+                return x, False, it
+            fresh = True
+        dx = -factor.solve(r.reshape(-1)).reshape(-1, 3)
+        step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
+        progress = step is not None
+        if not progress:
+            factor.reusable = False
+            if fresh:
+                return x, False, it
+            continue
+        alpha, r_new, rn_new = step
+        factor.reusable = alpha == 1.0 and rn_new <= opts.reuse_ratio * rn
+        fresh = False
+        x, r, rn = x + alpha * dx, r_new, rn_new
+        norms.append(rn)
+    return x, rn <= tol, opts.max_iterations
+
+
+def solve_static(
+    model: FEModel,
+    loads: Loads | None = None,
+    x0: np.ndarray | None = None,
+    *,
+    options: NewtonOptions | None = None,
+    device: str | None = None,
+    raise_on_failure: bool = True,
+) -> StaticResult:
+    """Static equilibrium of ``model`` under ``loads`` (default: gravity only).
+
+    ``x0`` (N, 3) m: initial positions (default: rest); fixed nodes keep their ``x0``
+    positions. ``device``: Warp device (default ``$GLOSSPLAN_DEVICE`` or ``"cpu"``).
+    Raises :class:`StaticSolveError` when no equilibrium is found (unless
+    ``raise_on_failure=False``: then the result has ``converged=False`` and the last
+    converged load step's state).
+    """
+    loads = loads or Loads()
+    opts = options or NewtonOptions()
+    system = EquilibriumSystem(Evaluator(model, device), loads)
+    x = np.array(model.mesh.nodes if x0 is None else x0, dtype=float)
+    if x.shape != model.mesh.nodes.shape:
+        raise ValueError(f"x0 must be {model.mesh.nodes.shape}, got {x.shape}")
+    r_full, valid, _ = system.residual(x, 1.0)
+    if not valid:
+        raise StaticSolveError("the initial positions have inverted elements", 0.0, ())
+    scale = max(system.norm(r_full), float(np.linalg.norm(system.gravity[system.free.all(1)])))
+    tol = opts.rtol * scale + opts.atol
+    norms: list[float] = []
+    steps: list[float] = []
+    factor = SparseFactor(symmetric=True)
+    done, step, total = 0.0, 1.0, 0
+    try:
+        while done < 1.0:
+            lam = min(1.0, done + step)
+            x_new, ok, its = newton(
+                system, x, lam, tol * lam if lam < 1 else tol, factor, opts, norms
+            )
+            total += its
+            if ok:
+                x, done = x_new, lam
+                steps.append(lam)
+                step = min(2.0 * step, 1.0)
+                continue
+            step *= 0.5
+            if step < opts.min_load_step:
+                message = (
+                    f"Newton's method did not converge: reached {done:.1%} of the load "
+                    f"(last residual {norms[-1] if norms else float('nan'):.3g} N, "
+                    f"tolerance {tol:.3g} N) after {total} iterations"
+                )
+                if raise_on_failure:
+                    raise StaticSolveError(message, done, tuple(norms))
+                break
+    finally:
+        factor.release()
+    _, _, theta = system.residual(x, 1.0)
+    return StaticResult(
+        x=x,
+        converged=done >= 1.0,
+        iterations=total,
+        residual_norms=tuple(norms),
+        load_factors=tuple(steps),
+        tolerance=tol,
+        volume_ratio=theta,
+        tangent=TangentSolver(system, x),
+    )

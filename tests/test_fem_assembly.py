@@ -1,0 +1,134 @@
+"""Warp element forces and tangents against the NumPy laws, finite differences and rigid motions."""
+
+import numpy as np
+import pytest
+
+from sim.fem.assembly import (
+    Evaluator,
+    fibre_force_matrix,
+    fibre_force_per_excitation,
+    internal_forces,
+)
+from sim.fem.box import box_mesh
+from sim.fem.material import MooneyRivlin, blemker_stress, mooney_rivlin_stress
+from sim.fem.model import FEModel, FibreEntries
+
+LAW = MooneyRivlin(c10=1037.0, c01=210.0, c11=150.0, c20=486.0, c02=90.0, bulk_modulus=5e4)
+
+
+def _model(with_fibres=True, seed=0):
+    mesh = box_mesh((3, 2, 2), (0.03, 0.02, 0.02))
+    rng = np.random.default_rng(seed)
+    E = mesh.element_count
+    fibres = None
+    if with_fibres:
+        m = 2 * E
+        a0 = rng.standard_normal((m, 3))
+        a0 /= np.linalg.norm(a0, axis=1)[:, None]
+        fibres = FibreEntries(
+            element=rng.integers(0, E, m),
+            direction=a0,
+            excitation=rng.uniform(size=m),
+            sigma_max=np.full(m, 2e4),
+        )
+    scale = rng.uniform(1.0, 6.0, E)
+    return FEModel.from_mesh(mesh, material=LAW, stiffness_scale=scale, fibres=fibres), rng
+
+
+def _numpy_forces(model, x):
+    """Reference Q1-P0 internal forces from the NumPy laws, element by element."""
+    d = model.discretization
+    hexes = model.mesh.hexes
+    F = np.einsum("ena,eqnb->eqab", x[hexes], d.grads)  # (E, 8q, 3, 3)
+    J = np.linalg.det(F)
+    theta = (d.wdv * J).sum(axis=1) / d.rest_volume
+    s = model.scale
+    p = s * model.material.kappa * (theta - 1.0)
+    g = np.linalg.inv(F).transpose(0, 1, 3, 2)
+    P = s[:, None, None, None] * mooney_rivlin_stress(F, model.material)
+    P = P + (p[:, None] * J)[..., None, None] * g
+    fib = model.fibre_entries
+    for k in range(len(fib)):
+        e = fib.element[k]
+        P[e] += blemker_stress(
+            F[e],
+            np.broadcast_to(fib.direction[k], (8, 3)),
+            np.full(8, fib.excitation[k]),
+            np.full(8, fib.sigma_max[k]),
+            model.blemker,
+        )
+    fe = np.einsum("eq,eqij,eqnj->eni", d.wdv, P, d.grads)
+    f = np.zeros_like(x)
+    np.add.at(f, hexes, fe)
+    return f
+
+
+def _deformed(model, rng, amp=0.1):
+    X = model.mesh.nodes
+    A = np.eye(3) + amp * rng.standard_normal((3, 3))
+    return X @ A.T + 0.03 * amp * 0.2 * rng.standard_normal(X.shape)
+
+
+def test_warp_forces_agree_with_numpy_laws():
+    model, rng = _model()
+    x = _deformed(model, rng)
+    f_np = _numpy_forces(model, x)
+    f_wp = internal_forces(model, x)
+    np.testing.assert_allclose(f_wp, f_np, rtol=1e-9, atol=1e-9 * np.abs(f_np).max())
+
+
+def test_zero_force_at_rest_without_excitation():
+    model, _ = _model()
+    model = model.with_excitation(np.zeros(len(model.fibres)))
+    f = internal_forces(model, model.mesh.nodes)
+    np.testing.assert_allclose(f, 0.0, atol=1e-12)
+
+
+def test_rigid_motion_gives_zero_force_and_objective_fibre_forces():
+    model, rng = _model()
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    t = np.array([0.1, -0.02, 0.05])
+    X = model.mesh.nodes
+    passive = model.with_excitation(np.zeros(len(model.fibres)))
+    np.testing.assert_allclose(internal_forces(passive, X @ R.T + t), 0.0, atol=1e-12)
+    # active fibres pre-stress the rest state; a rigid motion rotates their forces
+    f0 = internal_forces(model, X)
+    assert np.abs(f0).max() > 1e-3
+    np.testing.assert_allclose(internal_forces(model, X @ R.T + t), f0 @ R.T, atol=1e-10)
+
+
+@pytest.mark.parametrize("with_fibres", [False, True])
+def test_tangent_matches_finite_differences_of_forces(with_fibres):
+    model, rng = _model(with_fibres, seed=4)
+    ev = Evaluator(model)
+    x = _deformed(model, rng, amp=0.15)
+    K = ev.tangent(x)
+    eps = 1e-7
+    for _ in range(3):
+        d = rng.standard_normal(x.shape)
+        fd = (ev.forces(x + eps * d)[0] - ev.forces(x - eps * d)[0]) / (2 * eps)
+        np.testing.assert_allclose(
+            K @ d.ravel(), fd.ravel(), rtol=1e-6, atol=1e-7 * np.abs(fd).max()
+        )
+    np.testing.assert_allclose((K - K.T).toarray(), 0.0, atol=1e-9 * abs(K).max())
+
+
+def test_fibre_force_per_excitation_is_the_linear_response_to_excitation():
+    model, rng = _model(seed=5)
+    x = _deformed(model, rng)
+    per_entry = fibre_force_per_excitation(model, x)
+    G = fibre_force_matrix(model, per_entry)
+    m = len(model.fibres)
+    u0 = np.zeros(m)
+    f0 = internal_forces(model.with_excitation(u0), x)
+    for k in rng.choice(m, 4, replace=False):
+        u = u0.copy()
+        u[k] = 1.0
+        df = -(internal_forces(model.with_excitation(u), x) - f0)
+        np.testing.assert_allclose(
+            G[:, k].toarray().ravel(), df.ravel(), atol=1e-12 + 1e-9 * np.abs(df).max()
+        )
+    # assembled: the applied force of all excitations is G u
+    u = model.fibres.excitation
+    np.testing.assert_allclose(G @ u, -(internal_forces(model, x) - f0).ravel(), atol=1e-10)

@@ -1,0 +1,130 @@
+"""Static equilibrium against closed forms, incompressibility, refinement and sensitivities."""
+
+import numpy as np
+import pytest
+
+from sim.fem.assembly import fibre_force_matrix, fibre_force_per_excitation
+from sim.fem.box import box_mesh, nodes_on_plane
+from sim.fem.loads import ConstantForces, DofSprings, Loads
+from sim.fem.material import MooneyRivlin
+from sim.fem.model import FEModel, FibreEntries
+from sim.fem.static import NewtonOptions, StaticSolveError, solve_static
+
+STIFF = MooneyRivlin(c10=1037.0 * 20, c20=486.0 * 20)
+
+
+def _face_forces(mesh, axis, value, traction):
+    """Consistent nodal forces (N, 3) of a uniform traction vector on a box face."""
+    quads = mesh.boundary_quads()
+    on = np.all(np.abs(mesh.nodes[quads, axis] - value) < 1e-9, axis=1)
+    f = np.zeros((mesh.node_count, 3))
+    for q in quads[on]:
+        p = mesh.nodes[q]
+        area = np.linalg.norm(np.cross(p[1] - p[0], p[3] - p[0]))
+        f[q] += traction * area / 4.0
+    return f
+
+
+def test_uniaxial_stretch_matches_mooney_rivlin_closed_form():
+    L, W = 0.02, 0.01
+    mesh = box_mesh((2, 2, 2), (L, W, W))
+    law = MooneyRivlin(bulk_modulus=1e4 * 1037.0)
+    lam = 1.4
+    i1 = lam**2 + 2.0 / lam
+    w1 = law.c10 + 2.0 * law.c20 * (i1 - 3.0)
+    nominal = 2.0 * (lam**2 - 1.0 / lam) * w1 / lam  # P11 = sigma11 / lambda, Pa
+    # symmetry planes x=0, y=0, z=0 as stiff DOF springs; traction on x=L
+    dofs = np.concatenate([3 * nodes_on_plane(mesh, a, 0.0) + a for a in range(3)])
+    springs = DofSprings(dofs, mesh.nodes.reshape(-1)[dofs], 1e7)
+    traction = ConstantForces(_face_forces(mesh, 0, L, np.array([nominal, 0.0, 0.0])))
+    model = FEModel.from_mesh(mesh, material=law)
+    res = solve_static(model, Loads(gravity_scale=0.0, forces=(springs, traction)))
+    end = nodes_on_plane(mesh, 0, L)
+    side = nodes_on_plane(mesh, 1, W)
+    np.testing.assert_allclose(res.x[end, 0] / L, lam, rtol=0.01)
+    np.testing.assert_allclose(res.x[side, 1] / W, lam**-0.5, rtol=0.01)
+    # homogeneous: every element stretched alike
+    np.testing.assert_allclose(res.volume_ratio, 1.0, atol=1e-3)
+
+
+def _cantilever(counts, law=STIFF, size=(0.04, 0.01, 0.01)):
+    mesh = box_mesh(counts, size)
+    return FEModel.from_mesh(mesh.with_fixed(nodes_on_plane(mesh, 0, 0.0)), material=law)
+
+
+def _tip_deflection(model, res):
+    end = nodes_on_plane(model.mesh, 0, model.mesh.nodes[:, 0].max())
+    return float(np.mean(res.x[end, 2] - model.mesh.nodes[end, 2]))
+
+
+def test_volume_is_kept_as_bulk_modulus_grows_without_locking():
+    base = _cantilever((8, 2, 2), law=MooneyRivlin(c10=1037.0 * 5, c20=486.0 * 5))
+    soft = solve_static(base)
+    hard_model = base.with_bulk_modulus(1000 * base.material.kappa)
+    hard = solve_static(hard_model)
+    change_soft = np.abs(soft.volume_ratio - 1).max()
+    change_hard = np.abs(hard.volume_ratio - 1).max()
+    assert change_soft > 1e-3
+    assert change_hard < 0.01
+    np.testing.assert_array_less(change_hard, 0.01 * change_soft)
+    vol = hard_model.mesh.element_volumes(hard.x) / hard_model.mesh.element_volumes()
+    np.testing.assert_allclose(vol, 1.0, atol=0.01)
+    # no volumetric locking: the nearly incompressible beam still bends
+    assert abs(_tip_deflection(hard_model, hard)) > 0.5 * abs(_tip_deflection(base, soft))
+
+
+def test_cantilever_under_gravity_converges_under_refinement():
+    tips = []
+    for n in (1, 2, 4):
+        model = _cantilever((4 * n, n, n))
+        res = solve_static(model, options=NewtonOptions(rtol=1e-9))
+        assert res.converged
+        tips.append(_tip_deflection(model, res))
+    tips = np.array(tips)
+    assert np.all(tips < 0)  # sags under gravity (-z)
+    d1, d2 = abs(tips[1] - tips[0]), abs(tips[2] - tips[1])
+    assert d2 < 0.5 * d1, (tips, d1, d2)
+
+
+def test_unreachable_equilibrium_raises():
+    model = _cantilever((4, 1, 1), law=MooneyRivlin())
+    with pytest.raises(StaticSolveError, match="did not converge"):
+        solve_static(
+            model.with_gravity((0.0, 0.0, -9.81e4)),
+            options=NewtonOptions(max_iterations=5, min_load_step=0.2),
+        )
+
+
+def test_sensitivity_to_excitation_matches_finite_differences():
+    model = _cantilever((4, 1, 1))
+    E = model.mesh.element_count
+    fib = FibreEntries(
+        element=np.arange(E),
+        direction=np.tile([1.0, 0.0, 0.0], (E, 1)),
+        excitation=np.full(E, 0.3),
+        sigma_max=np.full(E, 3e3),
+    )
+    # the top layer of fibres bends the beam up
+    model = model.with_fibres(fib)
+    res = solve_static(model, options=NewtonOptions(rtol=1e-10))
+    G = fibre_force_matrix(model, fibre_force_per_excitation(model, res.x))
+    dx = res.solve_tangent(G.toarray())  # (3N, M)
+    h = 1e-4
+    for k in (0, 3):
+        u = fib.excitation.copy()
+        u[k] += h
+        xp = solve_static(model.with_excitation(u), x0=res.x, options=NewtonOptions(rtol=1e-11)).x
+        u[k] -= 2 * h
+        xm = solve_static(model.with_excitation(u), x0=res.x, options=NewtonOptions(rtol=1e-11)).x
+        fd = (xp - xm).ravel() / (2 * h)
+        np.testing.assert_allclose(dx[:, k], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_bad_model_inputs_are_rejected():
+    mesh = box_mesh((2, 1, 1), (0.02, 0.01, 0.01))
+    with pytest.raises(ValueError, match="unit vectors"):
+        FibreEntries([0], [[1.0, 1.0, 0.0]], [0.5], [1e5])
+    with pytest.raises(ValueError, match="one value per element"):
+        FEModel.from_mesh(mesh, stiffness_scale=np.ones(3))
+    with pytest.raises(ValueError, match="out of range"):
+        FEModel.from_mesh(mesh, fibres=FibreEntries([5], [[1.0, 0.0, 0.0]], [0.5], [1e5]))
