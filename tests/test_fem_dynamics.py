@@ -1,0 +1,59 @@
+"""Implicit Euler dynamics: a damped run settles to the static equilibrium; streaming control."""
+
+import threading
+
+import numpy as np
+
+from sim.fem.box import box_mesh, nodes_on_plane
+from sim.fem.dynamics import DynamicsOptions, simulate
+from sim.fem.loads import Loads
+from sim.fem.model import FEModel
+from sim.fem.static import NewtonOptions, solve_static
+
+
+def _cantilever():
+    mesh = box_mesh((8, 2, 2), (0.04, 0.01, 0.01))
+    return FEModel.from_mesh(mesh.with_fixed(nodes_on_plane(mesh, 0, 0.0)))
+
+
+def test_damped_dynamics_settles_to_the_static_solution():
+    model = _cantilever()
+    static = solve_static(model, options=NewtonOptions(rtol=1e-9))
+    sag = np.abs(static.x - model.mesh.nodes).max()
+    assert sag > 5e-3  # a large, nonlinear deflection
+    states = list(simulate(model, duration=1.0))
+    assert len(states) == 100
+    np.testing.assert_allclose(states[-1].t, 1.0)
+    np.testing.assert_allclose(states[-1].x, static.x, atol=1e-3 * sag)
+    np.testing.assert_allclose(states[-1].v, 0.0, atol=1e-2 * sag / 1.0)  # m/s
+    # fixed nodes never move
+    fixed = model.mesh.fixed
+    np.testing.assert_array_equal(states[-1].x[fixed], model.mesh.nodes[fixed])
+    # the tip falls monotonically in this overdamped system
+    tip = nodes_on_plane(model.mesh, 0, 0.04)
+    z = np.array([s.x[tip, 2].mean() for s in states])
+    assert np.all(np.diff(z[:30]) < 0)
+
+
+def test_stream_stops_and_evaluates_time_dependent_loads():
+    model = _cantilever()
+    seen = []
+
+    def loads(t):
+        seen.append(t)
+        return Loads(gravity_scale=min(1.0, t / 0.05))
+
+    stop = threading.Event()
+    states = []
+    for state in simulate(model, loads, stop=stop, options=DynamicsOptions(dt=0.01)):
+        states.append(state)
+        if len(states) == 3:
+            stop.set()
+    assert len(states) == 3
+    np.testing.assert_allclose(seen, [0.01, 0.02, 0.03])
+    np.testing.assert_allclose([s.t for s in states], [0.01, 0.02, 0.03])
+    # a consumer that simply stops iterating also ends the run
+    stream = simulate(model, duration=None)
+    first = next(stream)
+    stream.close()
+    assert first.t == 0.01
