@@ -44,6 +44,7 @@ def ensure_device(device: str | None) -> str:
         return device
     with _lock:
         if device not in _ready:
+            wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # stdout stays clean
             wp.init()
             if not wp.is_device_available(wp.get_device(device)):
                 raise ValueError(f"Warp device {device!r} is not available")
