@@ -126,15 +126,16 @@ class Page:
             )
 
     def centre_of(self, text: str, selector: str):
-        """Centre (x, y) of the first visible ``selector`` element whose control row reads
-        ``text``, or None."""
+        """Centre (x, y) of the first ``selector`` element whose control row reads ``text``,
+        scrolled into view; None if there is none."""
         js = f"""(() => {{
             for (const el of document.querySelectorAll({json.dumps(selector)})) {{
                 let row = el;
                 for (let i = 0; i < 6 && !row.textContent.trim(); i++) row = row.parentElement;
+                if (row.textContent.trim() !== {json.dumps(text)}) continue;
+                el.scrollIntoView({{block: "center"}});
                 const r = el.getBoundingClientRect();
-                if (row.textContent.trim() === {json.dumps(text)} && r.width > 0)
-                    return [r.x + r.width / 2, r.y + r.height / 2];
+                if (r.width > 0) return [r.x + r.width / 2, r.y + r.height / 2];
             }}
             return null;
         }})()"""
@@ -172,12 +173,18 @@ def chromium() -> str:
 
 
 @pytest.fixture(scope="module")
-def ui():
+def ui(tmp_path_factory):
+    from app.session import SessionManager
+    from app.store import Store
     from app.ui.app import start_ui
 
-    server = start_ui(None, "127.0.0.1", free_port())
+    store = Store(tmp_path_factory.mktemp("data"))
+    manager = SessionManager(store)
+    server = start_ui(manager, "127.0.0.1", free_port())
     yield server
     server.stop()
+    manager.close()
+    store.close()
 
 
 @pytest.fixture
@@ -188,28 +195,113 @@ def page(chromium, ui):
     p.close()
 
 
-def test_planner_renders_the_tongue_and_reacts(ui, page):
-    view = wait_for(lambda: next(iter(ui.tabs.values()), None), "the tab's session view")
-    rgb = wait_for(
-        lambda: (lambda s: s if tongue_mask(s).mean() > 0.03 else None)(page.screenshot()[0]),
-        "the tongue to be rendered",
+def project(camera, points_mm: np.ndarray) -> np.ndarray:
+    """(n, 2) viewport pixels of scene points (n, 3) mm for a viser camera (OpenCV frame: x
+    right, y down, z forward; ``fov`` vertical)."""
+    import viser.transforms as vtf
+
+    rotation = vtf.SO3(np.asarray(camera.wxyz)).as_matrix()
+    local = (np.asarray(points_mm) - np.asarray(camera.position)) @ rotation
+    focal = 0.5 * HEIGHT / np.tan(0.5 * camera.fov)
+    return np.stack(
+        [
+            0.5 * WIDTH + focal * local[:, 0] / local[:, 2],
+            0.5 * HEIGHT + focal * local[:, 1] / local[:, 2],
+        ],
+        axis=1,
     )
+
+
+def changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
+    """Fraction of canvas pixels (left of the panel) whose colour changed visibly."""
+    w = int(0.7 * WIDTH)
+    return float((np.abs(a[:, :w].astype(int) - b[:, :w].astype(int)).sum(axis=2) > 30).mean())
+
+
+def screenshot_when(page: Page, condition, what: str) -> np.ndarray:
+    def probe():
+        rgb = page.screenshot()[0]
+        return rgb if condition(rgb) else None
+
+    return wait_for(probe, what)
+
+
+def close_notifications(page: Page) -> None:
+    page.evaluate(
+        "document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+    )
+
+
+def test_planner_in_a_real_browser(ui, page, chromium):
+    from sim.resection import lateral_border_chain
+    from sim.tongue import preop_surface
+
+    view = wait_for(lambda: next(iter(ui.tabs.values()), None), "the tab's session view")
+    wait_for(lambda: "preop" in view.drawn or None, "the pre-op model to be drawn")
+    rgb = screenshot_when(page, lambda s: tongue_mask(s).mean() > 0.03, "the tongue on screen")
     canvas = rgb[:, : int(0.7 * WIDTH)]
     assert tongue_mask(canvas).mean() > 0.05, "the tongue covers too little of the canvas"
     assert canvas.reshape(-1, 3).std(axis=0).min() > 10, "the canvas is blank"
+    close_notifications(page)
+
+    # delineate: click a 20 x 10 mm ellipse on the left lateral border, point by point
+    chain = lateral_border_chain(preop_surface(), side="left")
+    before = page.screenshot()[0]
+    for u, v in project(view.client.camera, chain * 1e3):
+        page.click(u, v)
+        time.sleep(0.25)  # as a person would: synthetic clicks a few ms apart get dropped
+    wait_for(
+        lambda: len(view.points) == len(chain) or None,
+        f"all {len(chain)} clicks to reach the server (got {len(view.points)})",
+    )
+    # each click lands on the surface, within a pixel's worth of the aimed-at point
+    np.testing.assert_allclose(np.asarray(view.points), chain, atol=0.5e-3)
+    wait_for(lambda: view.volume is not None or None, "the selection and volume preview")
+    after = screenshot_when(
+        page, lambda s: changed_fraction(before, s) > 0.002, "the selection and volume on screen"
+    )
+
+    # resect through the page's button: the draft is recorded by the session, the job runs
+    page.click(*wait_for(lambda: page.centre_of("1. Resect", "button"), "the Resect button"))
+    wait_for(lambda: "resection" in view.drawn or None, "the resection", timeout=60.0)
+    state = view.session.state()
+    assert [st["step"] for st in state["steps"]] == [
+        "preop",
+        "delineation",
+        "resection_volume",
+        "resection",
+    ]
+    np.testing.assert_allclose(state["steps"][1]["inputs"]["points_mm"], chain * 1e3, atol=0.5)
+    np.testing.assert_array_equal(view.session.value("delineation").faces, view.selection.faces)
+    resected = screenshot_when(
+        page, lambda s: changed_fraction(after, s) > 0.01, "the resected tongue beside"
+    )
     if path := os.environ.get("GLOSSPLAN_SCREENSHOT"):
+        close_notifications(page)
+        time.sleep(1.0)
         with open(path, "wb") as fh:
             fh.write(page.screenshot()[1])
 
-    # hide the tongue surface through its checkbox: the server sees it, the canvas changes
-    box = wait_for(
-        lambda: page.centre_of("Tongue surface", "input[type=checkbox]"),
-        "the 'Tongue surface' checkbox",
-    )
-    page.click(*box)
-    wait_for(lambda: not view.panel.show_tongue.value, "the checkbox to reach the server")
-    hidden = wait_for(
-        lambda: (lambda s: s if tongue_mask(s).mean() < 0.01 else None)(page.screenshot()[0]),
-        "the tongue to disappear from the canvas",
-    )
-    assert tongue_mask(hidden[:, : int(0.7 * WIDTH)]).mean() < 0.01
+    # a second tab is a session of its own
+    other = Page(chromium)
+    try:
+        other.call("Page.navigate", url=f"http://127.0.0.1:{ui.get_port()}/")
+        second = wait_for(
+            lambda: next((t for t in ui.tabs.values() if t is not view), None), "a second tab"
+        )
+        wait_for(lambda: "preop" in second.drawn or None, "the second tab's pre-op model")
+        assert second.session_id != view.session_id
+        assert second.points == [] and list(second.drawn) == ["preop"]
+        assert len(view.session.state()["steps"]) == 4
+    finally:
+        other.close()
+
+    # undo the resection from the page: the post-op tongue goes, the plan is one step shorter
+    page.click(*wait_for(lambda: page.centre_of("Undo last step", "button"), "the Undo button"))
+    wait_for(lambda: "resection" not in view.drawn or None, "the undo")
+    assert [st["step"] for st in view.session.state()["steps"]] == [
+        "preop",
+        "delineation",
+        "resection_volume",
+    ]
+    screenshot_when(page, lambda s: changed_fraction(resected, s) > 0.01, "the undo on screen")

@@ -6,8 +6,10 @@ import trimesh
 import viser.transforms as vtf
 
 from app.ui import scene
-from app.ui.muscle_glyphs import MuscleGlyphs, reference_glyphs, z_to_direction_wxyz
-from sim.reference import load_reference
+from app.ui.muscle_glyphs import element_glyphs, group_of, z_to_direction_wxyz
+from sim.muscle_field import MuscleField
+from sim.muscles.elements import element_muscles
+from sim.voxel import Attachments, voxelize
 
 
 def test_quaternions_rotate_z_onto_each_direction():
@@ -23,44 +25,41 @@ def test_quaternions_rotate_z_onto_each_direction():
 
 
 @pytest.fixture(scope="module")
-def glyphs() -> MuscleGlyphs:
-    return reference_glyphs(load_reference())
+def box_glyphs():
+    """A 20 x 10 x 10 mm box in 8 mm^3 voxels with a two-bundle field: bundle A along x in the
+    lower half (z < 0), bundle B along y above; samples at the element centroids."""
+    box = trimesh.creation.box(extents=(0.02, 0.01, 0.01))
+    attach = Attachments(jaw=np.zeros((0, 3)), hyoid=np.zeros((0, 3)), tip=np.zeros(3))
+    voxel = voxelize(box.vertices, box.faces, 8e-9, attach)
+    c = voxel.mesh.centroids()
+    upper = c[:, 2] > 0
+    directions = np.where(upper[:, None], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+    field = MuscleField(c, directions, upper.astype(int), ("A", "B"))
+    return voxel, element_glyphs(voxel, element_muscles(voxel, field))
 
 
-def test_one_glyph_per_bundle_element_at_its_centroid(glyphs):
-    ref = load_reference()
-    assert len(glyphs.centres) == sum(len(m.elements) for m in ref.muscles)
-    for m in ref.muscles:
-        centres, directions = glyphs.of_bundle(m.name)
-        np.testing.assert_allclose(centres, ref.nodes[ref.hexes[m.elements]].mean(axis=1))
-        np.testing.assert_allclose(np.linalg.norm(directions, axis=1), 1.0)
+def test_one_glyph_per_element_muscle_at_its_centroid(box_glyphs):
+    voxel, glyphs = box_glyphs
+    c = voxel.mesh.centroids()
+    assert len(glyphs.centres) == voxel.mesh.element_count
+    np.testing.assert_allclose(glyphs.length, 0.8 * 2e-3, rtol=1e-9)
+    centres, directions = glyphs.of_bundle("A")
+    np.testing.assert_allclose(np.sort(centres[:, 0]), np.sort(c[c[:, 2] < 0, 0]))
+    np.testing.assert_allclose(directions, np.tile([1.0, 0.0, 0.0], (len(directions), 1)))
+    centres, directions = glyphs.of_bundle("B")
+    assert np.all(centres[:, 2] > 0)
+    np.testing.assert_allclose(directions, np.tile([0.0, 1.0, 0.0], (len(directions), 1)))
     with pytest.raises(KeyError, match="no muscle bundle 'XX'"):
         glyphs.of_bundle("XX")
 
 
-def test_glyph_directions_are_fibre_segment_directions(glyphs):
-    ref = load_reference()
-    for m in ref.muscles:
-        seg = ref.nodes[m.segments[:, 1]] - ref.nodes[m.segments[:, 0]]
-        seg /= np.linalg.norm(seg, axis=1, keepdims=True)
-        _, directions = glyphs.of_bundle(m.name)
-        # each glyph is parallel to some segment of its own bundle
-        best = np.max(np.abs(directions @ seg.T), axis=1)
-        np.testing.assert_allclose(best, 1.0, atol=1e-12)
-
-
-def test_glyphs_mirror_between_left_and_right(glyphs):
-    """The reference model is nearly symmetric about y = 0: the _L glyph field mirrored onto
-    _R lies within a millimetre of it, with mirrored directions."""
-    mirror = np.array([1.0, -1.0, 1.0])
-    for name in ("GGP", "STY", "HG", "TRANS"):
-        cl, dl = glyphs.of_bundle(f"{name}_L")
-        cr, dr = glyphs.of_bundle(f"{name}_R")
-        assert np.all(cl[:, 1] < 0.5e-3) and np.all(cr[:, 1] > -0.5e-3)
-        dist = np.linalg.norm((cl * mirror)[:, None] - cr[None], axis=2)
-        np.testing.assert_allclose(dist.min(axis=1), 0.0, atol=1e-3)
-        pair = dist.argmin(axis=1)
-        np.testing.assert_allclose(np.abs(np.sum(dl * mirror * dr[pair], axis=1)), 1.0, atol=0.1)
+def test_bundle_groups():
+    assert [group_of(b) for b in ("GGP_L", "TRANS_R", "SL", "STY_L")] == [
+        "GGP",
+        "TRANS",
+        "SL",
+        "STY",
+    ]
 
 
 def test_units_round_trip():
@@ -101,6 +100,17 @@ def test_ray_hit_finds_the_near_face_of_a_box():
     np.testing.assert_allclose(hit[0], [-0.01, 0.001, 0.002], atol=1e-12)
     assert abs(box.face_normals[hit[1]][0] + 1.0) < 1e-12
     assert scene.ray_hit(box, (-50.0, 30.0, 0.0), (1.0, 0.0, 0.0)) is None
+
+
+def test_side_by_side_copy_stands_to_the_right_and_clear():
+    bounds = np.array([[0.05, -0.03, 0.05], [0.13, 0.03, 0.11]])
+    offset = scene.beside_offset(bounds)
+    assert abs(offset[2]) < 1e-9  # horizontal
+    right = np.cross(-scene.VIEW_DIRECTION, [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(np.cross(offset, right), 0.0, atol=1e-9)  # across the view
+    assert offset @ right > np.abs((bounds[1] - bounds[0]) * 1e3 @ right / np.linalg.norm(right))
+    position, look_at = scene.view_of(bounds, offset)
+    np.testing.assert_allclose(look_at, [90.0, 0.0, 80.0] + 0.5 * offset, rtol=1e-6)
 
 
 def test_view_looks_at_the_box_centre_from_outside():

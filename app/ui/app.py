@@ -1,97 +1,783 @@
 """The planner UI: one viser server, one isolated planning session per browser tab.
 
-:func:`start_ui` starts the server on a session manager. Each tab (viser client) gets a
-:class:`TabView`: its own scene (``client.scene``), its own panel (``client.gui``) and its own
-backend session. Callbacks run on viser's thread pool and only read values, draw them, or hand
-work to the session (whose worker runs the long steps); they never compute a plan step
-themselves.
+:func:`start_ui` starts the server on a :class:`app.session.SessionManager`. Each tab (viser
+client) gets a :class:`TabView`: its own scene (``client.scene``), its own panel
+(``client.gui``) and its own session, created through the manager exactly as the HTTP API
+creates one. Every plan change goes through that session (``run_step``, ``undo``, ``replay``,
+``cancel``); the tab keeps no plan state, only the draft the surgeon is still editing (the
+clicked points, the volume parameters and drags of the next steps) and what it has drawn.
+
+Live previews of a draft run the plan step's own computation (``StepSpec.compute``, the code
+``run_step`` runs) on the values of the done steps, without recording anything; see
+:meth:`TabView.preview`.
+
+Threads: viser runs callbacks on its thread pool and the session emits events on its worker
+thread. Both only post tasks to the tab's :class:`app.ui.painter.Painter`, which owns the draft,
+talks to the session and draws; long steps run on the session worker, so nothing here waits for
+them.
 """
 
 from __future__ import annotations
 
-import threading
-import traceback
+import io
+import json
+import logging
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import count
+from typing import Any
 
+import numpy as np
 import viser
 
+from app.session import Session, SessionError, SessionManager
 from app.ui import scene as draw
-from app.ui.panel import Panel, build_panel
-from app.ui.preop import PreopView, builtin_preop_view
-from sim.reference import GROUPS
+from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
+from app.ui.painter import Painter
+from app.ui.panel import Panel, build_panel, set_enabled
+from sim.reference import GROUPS, load_palate
+
+log = logging.getLogger(__name__)
+
+MM = 1e-3
+DRAFT_STEPS = ("delineation", "resection_volume")
+"""Steps the tab edits as a draft with live preview, then records when the surgeon resects."""
+
+
+@dataclass(frozen=True)
+class StepButton:
+    """A plan-step button: the plan step it runs and the panel attribute of its button."""
+
+    step: str
+    attribute: str
+
+
+STEP_BUTTONS = (
+    StepButton("resection", "resect"),
+    StepButton("suture", "suture"),
+    StepButton("postop", "build_postop"),
+)
+
+
+def _no_progress(fraction: float, message: str = "", frame: dict | None = None) -> None:
+    """Progress sink of a preview (previews are short and not jobs)."""
 
 
 class TabView:
-    """The scene and panel of one browser tab, bound to its own session."""
+    """The scene, the panel and the session of one browser tab."""
 
-    def __init__(self, client: viser.ClientHandle, preop: PreopView, manager=None):
+    def __init__(self, client: viser.ClientHandle, manager: SessionManager):
         self.client = client
-        self.preop = preop
         self.manager = manager
-        self.lock = threading.Lock()
+        self.scene = client.scene
+        self.specs = {s.name: s for s in manager.steps}
+        self.beside = draw.beside_offset(load_palate().bounds)
+        """Offset (mm) of the post-op frame in the side-by-side view (clear of the palate)."""
+        self.frame_bounds = load_palate().bounds
+        """(2, 3) m: the box the camera frames (the pre-op tongue once it is drawn)."""
+        self.painter = Painter(str(client.client_id), self._report_error)
         self.panel: Panel = build_panel(client.gui, GROUPS)
+        self.session_id, token = manager.create()
+        self.session: Session = manager.get(self.session_id, token)
+        self.drawn: dict[str, dict] = {}
+        """Recorded inputs of each done plan step whose value is drawn, by step name."""
+        self.points: list[np.ndarray] = []
+        """Draft delineation: the clicked surface points (3,) m, in order."""
+        self.halfway_offsets: np.ndarray | None = None
+        """Draft drags of the halfway ring, (k, 3) m, or None."""
+        self.selection = None
+        self.volume = None
+        """The selection and resection volume on show (preview or recorded), or None."""
+        self.draft_error: str | None = None
+        self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
-        self._draw_preop()
-        self._bind_view_controls()
-        self.panel.status.content = "**glossplan** · partial glossectomy planner · lengths in mm"
+        self._state: dict | None = None
+        self._dragging = False
+        self._actions = count()
+        self._unsubscribe = self.session.subscribe(self._on_event)
+        self._draw_context()
+        self._bind()
+        self.panel.status.content = f"**glossplan** · session `{self.session_id}` · lengths in mm"
+        self.act("start", self._start)
 
-    # drawing
+    # running things
 
-    def _draw_preop(self) -> None:
-        s, p, v = self.client.scene, self.panel, self.preop
+    def act(self, what: str, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` on the painter thread, after what is already posted; a session error or
+        bad input becomes a notification titled "Cannot <what>"."""
+
+        def task() -> None:
+            try:
+                fn()
+            except SessionError as exc:
+                self.notify(f"Cannot {what}", exc.message)
+            except ValueError as exc:
+                self.notify(f"Cannot {what}", str(exc))
+
+        self.painter.post(f"action-{next(self._actions)}", task)
+
+    def notify(self, title: str, body: str, *, error: bool = True) -> None:
+        self.client.add_notification(
+            title,
+            body,
+            color="red" if error else "blue",
+            auto_close_seconds=12.0 if error else 5.0,
+        )
+
+    def _report_error(self, exc: BaseException) -> None:
+        log.error("UI task failed", exc_info=exc)
+        self.notify("Internal error", f"{type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        self._unsubscribe()
+        self.painter.close()
+
+    def _start(self) -> None:
+        volume = float(self.panel.element_volume.value)
+        self.session.run_step("preop", {"element_volume_mm3": volume}, wait=False)
+
+    def state(self) -> dict:
+        """The session's state as last read by :meth:`sync_plan`."""
+        if self._state is None:
+            self._state = self.session.state()
+        return self._state
+
+    def done(self) -> list[str]:
+        return [s["step"] for s in self.state()["steps"]]
+
+    def preview(self, name: str, inputs: dict, values: dict):
+        """The value plan step ``name`` would have with ``inputs`` after the steps whose
+        ``values`` are given, computed by the step's own code and recorded nowhere. Raises
+        ``ValueError`` for invalid inputs, as ``run_step`` would."""
+        spec = self.specs[name]
+        return spec.compute(spec.normalize(inputs), values, _no_progress)
+
+    # session events (on the worker thread: post, never draw or wait here)
+
+    def _on_event(self, event: dict) -> None:
+        kind = event.get("type")
+        if kind == "job":
+            job = event["job"]
+            self.painter.post("job", lambda: self._show_job(job))
+        elif kind == "plan":
+            self.painter.post("plan", self.sync_plan)
+
+    def _show_job(self, job: dict) -> None:
+        p = self.panel
+        status = job["status"]
+        label = job["step"] or job["kind"]
+        if job["kind"] == "restore":
+            return
+        if status in ("queued", "running"):
+            p.progress.visible = True
+            p.progress.value = 100.0 * float(job["progress"])
+            p.progress_label.content = f"**{label}** · {job['message'] or status}"
+        else:
+            p.progress.visible = False
+            p.progress_label.content = f"**{label}** · {status}"
+            if status == "failed":
+                self.notify(f"{label} failed", job["error"] or "failed")
+            elif status == "cancelled":
+                self.notify(f"{label} cancelled", job["message"], error=False)
+        self._state = self.session.state()
+        self._update_controls()
+
+    # the plan
+
+    def sync_plan(self) -> None:
+        """Bring the scene up to the session's plan: take back the steps that were undone or
+        replaced (their inputs become the draft again), draw the new ones, refresh the
+        preview of the draft."""
+        self._state = self.session.state()
+        done = {s["step"]: s["inputs"] for s in self._state["steps"]}
+        for name in [n for n in reversed(list(self.drawn)) if done.get(n) != self.drawn[n]]:
+            inputs = self.drawn.pop(name)
+            DRAWERS[name].clear(self, inputs)
+        new = [n for n in done if n not in self.drawn and n in DRAWERS]
+        if new:
+            values = self.session.values()
+            for name in new:
+                DRAWERS[name].draw(self, values[name], done[name])
+                self.drawn[name] = done[name]
+        self.refresh_draft()
+        self._update_controls()
+
+    def _update_controls(self) -> None:
+        p = self.panel
+        state = self.state()
+        busy = state["busy"]
+        done = self.done()
+        nxt = state["next_step"]
+        for b in STEP_BUTTONS:
+            button = getattr(p, b.attribute)
+            if b.step not in self.specs:
+                why = f"not available yet: the planner has no '{b.step}' step"
+            elif busy:
+                why = "wait for the running step or cancel it"
+            elif b.step in done:
+                why = f"'{b.step}' is done; undo it to change it"
+            elif b.step == "resection" and nxt in DRAFT_STEPS and self.draft_error:
+                why = self.draft_error
+            elif b.step != nxt and not (b.step == "resection" and nxt in DRAFT_STEPS):
+                why = f"the next step is '{nxt}'"
+            else:
+                why = ""
+            set_enabled(button, not why, why)
+        editing = not busy and "delineation" not in done and "preop" in done
+        set_enabled(p.undo_point, editing and bool(self.points), "no point to take back")
+        set_enabled(p.clear_points, editing and bool(self.points), "no point to clear")
+        shaping = not busy and "resection_volume" not in done
+        for slider in (p.apex_depth_mm, p.halfway_scale, p.halfway_depth_mm):
+            set_enabled(slider, shaping, "the resection volume is recorded; undo to change it")
+        set_enabled(
+            p.undo_step,
+            len(done) > 1 and not busy,
+            "wait for the running step" if busy else "nothing to undo",
+        )
+        set_enabled(p.cancel, busy, "no step is running")
+        set_enabled(
+            p.element_volume,
+            done == ["preop"] and not busy,
+            "undo back to the pre-op model to change the element size",
+        )
+        set_enabled(p.download_meshes, bool(done), "no step is done yet")
+        set_enabled(p.save_plan, bool(done), "no step is done yet")
+        for control in (p.fibrosis_extent_mm, p.fibrosis_stiffness):
+            set_enabled(
+                control,
+                "postop" in self.specs and "postop" not in done and not busy,
+                "not available yet: the planner has no 'postop' step",
+            )
+        set_enabled(
+            p.run_maneuvers,
+            "maneuvers" in self.specs and not busy,
+            "not available yet: the planner has no 'maneuvers' step",
+        )
+
+    # the draft: delineation and resection volume before they are recorded
+
+    def refresh_draft(self) -> None:
+        """Preview the draft steps that are not done: the selection of the clicked points and
+        the volume under it; say what is wrong with the draft, if anything."""
+        done = self.done()
+        if "preop" not in done:
+            return
+        if "delineation" not in done:
+            draw.draw_delineation(self.scene, "/plan/delineation", np.reshape(self.points, (-1, 3)))
+            self.selection = self.volume = None
+            values = self.session.values("preop")
+            if len(self.points) < 3:
+                self._set_draft_error(f"{len(self.points)} of at least 3 points clicked")
+            else:
+                try:
+                    self.selection = self.preview(
+                        "delineation", {"points_mm": self._points_mm()}, values
+                    )
+                except ValueError as exc:
+                    self._set_draft_error(str(exc))
+            self._draw_selection()
+            if self.selection is None:
+                self._draw_volume()
+                return
+            values = {**values, "delineation": self.selection}
+        elif "resection_volume" not in done:
+            values = self.session.values("delineation")
+        else:
+            return
+        try:
+            self.volume = self.preview("resection_volume", self.volume_inputs(), values)
+            self._set_draft_error(None)
+        except ValueError as exc:
+            self.volume = None
+            self._set_draft_error(str(exc))
+        self._draw_volume()
+
+    def _set_draft_error(self, message: str | None) -> None:
+        self.draft_error = message
+        n = len(self.points)
+        info = f"{n} point{'s' if n != 1 else ''} · click on the tongue to add points"
+        if self.selection is not None:
+            info = (
+                f"{n} points · selected area {self.selection.area / MM**2:.0f} mm² · "
+                f"{len(self.selection.border)} border vertices"
+            )
+        if "delineation" in self.done():
+            info = "Delineation recorded; undo the step to change it."
+        self.panel.delineation_info.content = info + (f"\n\n⚠ {message}" if message else "")
+        self._update_controls()
+
+    def _points_mm(self) -> list[list[float]]:
+        return (np.reshape(self.points, (-1, 3)) / MM).tolist()
+
+    def volume_inputs(self) -> dict:
+        """The draft inputs of the ``resection_volume`` step (mm)."""
+        p = self.panel
+        offsets = self.halfway_offsets
+        if offsets is not None and (
+            self.selection is None or len(offsets) != len(self.selection.border)
+        ):
+            offsets = self.halfway_offsets = None
+        return {
+            "apex_depth_mm": float(p.apex_depth_mm.value),
+            "halfway_scale": float(p.halfway_scale.value),
+            "halfway_depth_mm": float(p.halfway_depth_mm.value),
+            "halfway_offsets_mm": None if offsets is None else (offsets / MM).tolist(),
+        }
+
+    def add_point(self, point: np.ndarray) -> None:
+        """Append a surface point (3,) m to the draft delineation (painter thread)."""
+        if "delineation" in self.done():
+            raise ValueError("the delineation is recorded; undo the steps back to it to edit it")
+        self.points.append(np.asarray(point, dtype=float))
+        self.halfway_offsets = None
+        self.refresh_draft()
+
+    def _draw_selection(self) -> None:
+        sel = self.selection
+        preop = self.session.values("preop")["preop"]
+        mask = np.zeros(len(preop.surface.faces), dtype=bool)
+        if sel is not None:
+            mask[np.asarray(sel.faces)] = True
+        handle = draw.draw_selection(
+            self.scene, "/plan/selection", preop.surface.vertices, preop.surface.faces, mask
+        )
+        if handle is not None and "delineation" not in self.done():
+            handle.on_click(self._on_tongue_click)  # it covers the tongue where it shows
+
+    def _draw_volume(self) -> None:
+        s = self.scene
+        vol = self.volume
+        if vol is None:
+            for name in ("/plan/volume", "/plan/closure_line", "/plan/handles"):
+                s.remove_by_name(name)
+            return
+        if not self._see_through and self.panel.tongue_opacity.value == 1.0:
+            self._see_through = True
+            self.panel.tongue_opacity.value = 0.6
+            self._apply_opacity()
         with self.client.atomic():
-            draw.draw_surface(s, "/palate", v.palate.vertices, v.palate.faces, color=draw.PALATE)
-            self.tongue = draw.draw_surface(s, "/preop/tongue", v.surface.vertices, v.surface.faces)
-            self.fe_mesh = draw.draw_fe_mesh(
-                s, "/preop/fe_mesh", v.voxel.mesh.nodes, v.boundary_quads, visible=False
+            handle = draw.draw_resection_volume(
+                s, "/plan", vol.vertices, vol.faces, np.stack([vol.closure.start, vol.closure.end])
             )
-            draw.draw_attachments(s, "/preop/attachments", v.jaw, v.hyoid)
-            self.muscles = draw.draw_muscles(
-                s, "/preop/muscles", v.glyphs, visible=p.show_muscles.value
+            if "delineation" not in self.done():
+                handle.on_click(self._on_tongue_click)  # its top lies just above the tongue
+            self._place_handles(editable="resection_volume" not in self.done())
+
+    def _place_handles(self, editable: bool) -> None:
+        """The apex handle (moves along the area normal only) and the halfway handle at
+        Phw(i) for the chosen i, as transform controls; hidden when not editable."""
+        p, s, vol = self.panel, self.scene, self.volume
+        show = editable and p.show_handles.value and vol is not None
+        if not show:
+            s.remove_by_name("/plan/handles")
+            return
+        if self._dragging:
+            return
+        k = len(vol.halfway)
+        if p.halfway_index.max != k - 1:
+            p.halfway_index.max = k - 1
+        i = min(int(p.halfway_index.value), k - 1)
+        apex = s.add_transform_controls(
+            "/plan/handles/apex",
+            scale=8.0,
+            wxyz=z_to_direction_wxyz(np.reshape(vol.normal, (1, 3)))[0],
+            position=draw.to_mm(vol.apex),
+            active_axes=(False, False, True),
+            disable_rotations=True,
+            disable_sliders=True,
+            depth_test=False,
+        )
+        half = s.add_transform_controls(
+            "/plan/handles/halfway",
+            scale=6.0,
+            position=draw.to_mm(vol.halfway[i]),
+            disable_rotations=True,
+            depth_test=False,
+        )
+        apex.on_update(lambda e: self._on_drag(e, "apex"))
+        half.on_update(lambda e: self._on_drag(e, "halfway"))
+
+    def _on_drag(self, event, which: str) -> None:
+        """Transform-control callback (viser thread): post the drag to the painter."""
+        phase = event.phase
+        point = draw.to_m(event.target.position)
+        self._dragging = phase != "end"
+        self.painter.post("drag", lambda: self._apply_drag(which, point, phase))
+
+    def _apply_drag(self, which: str, point: np.ndarray, phase: str) -> None:
+        from sim.resection.volume import dragged_apex, dragged_halfway
+
+        vol = self.volume
+        if vol is None or "resection_volume" in self.done():
+            return
+        p = self.panel
+        if which == "apex":
+            depth_mm = dragged_apex(vol, point).apex_depth / MM
+            lo, hi = p.apex_depth_mm.min, p.apex_depth_mm.max
+            p.apex_depth_mm.value = float(np.clip(depth_mm, lo, hi))
+        else:
+            i = min(int(p.halfway_index.value), len(vol.halfway) - 1)
+            self.halfway_offsets = np.asarray(dragged_halfway(vol, i, point).halfway_offsets)
+        if phase == "end":
+            self._dragging = False
+        self.refresh_draft()
+
+    # drawing recorded steps
+
+    def _draw_context(self) -> None:
+        palate = load_palate()
+        with self.client.atomic():
+            draw.configure_lighting(self.scene)
+            self.scene.add_frame("/preop", show_axes=False)
+            self.scene.add_frame("/plan", show_axes=False)
+            self.scene.add_frame("/postop", show_axes=False)
+            draw.draw_surface(
+                self.scene, "/palate", palate.vertices, palate.faces, color=draw.PALATE
             )
 
-    def _bind_view_controls(self) -> None:
-        p, s = self.panel, self.client.scene
+    def draw_preop(self, value, inputs: dict) -> None:
+        s, p = self.scene, self.panel
+        vm = value.voxel
+        self.frame_bounds = value.surface.bounds
+        with self.client.atomic():
+            tongue = draw.draw_surface(
+                s,
+                "/preop/tongue",
+                value.surface.vertices,
+                value.surface.faces,
+                visible=p.show_tongue.value,
+            )
+            self._apply_opacity()
+            tongue.on_click(self._on_tongue_click)
+            draw.draw_fe_mesh(
+                s,
+                "/preop/fe_mesh",
+                vm.mesh.nodes,
+                vm.mesh.boundary_quads(),
+                visible=p.show_fe_mesh.value,
+            )
+            draw.draw_attachments(
+                s,
+                "/preop/attachments",
+                vm.mesh.nodes[vm.jaw_nodes],
+                vm.mesh.nodes[vm.hyoid_nodes],
+                visible=p.show_attachments.value,
+            )
+        self._clear_muscles()
+        if p.show_muscles.value:
+            self._draw_muscles()
 
-        def visibility(checkbox, name):
-            @checkbox.on_update
-            def _(_event) -> None:
-                handle = s.get_handle_by_name(name)
-                if handle is not None:
-                    handle.visible = checkbox.value
+    def clear_preop(self, inputs: dict) -> None:
+        for name in ("/preop/tongue", "/preop/fe_mesh", "/preop/attachments"):
+            self.scene.remove_by_name(name)
+        self._clear_muscles()
+
+    def draw_delineation(self, selection, inputs: dict) -> None:
+        self.points = [np.asarray(q) * MM for q in inputs["points_mm"]]
+        self.selection = selection
+        draw.draw_delineation(self.scene, "/plan/delineation", np.asarray(selection.chain))
+        self._draw_selection()
+        self._set_draft_error(None)
+
+    def clear_delineation(self, inputs: dict) -> None:
+        """Undone: the recorded points become the draft again."""
+        self.points = [np.asarray(q) * MM for q in inputs["points_mm"]]
+        self.selection = None
+        self._draw_selection()
+
+    def draw_resection_volume(self, volume, inputs: dict) -> None:
+        p = self.panel
+        p.apex_depth_mm.value = inputs["apex_depth_mm"]
+        p.halfway_scale.value = inputs["halfway_scale"]
+        p.halfway_depth_mm.value = inputs["halfway_depth_mm"]
+        offsets = inputs["halfway_offsets_mm"]
+        self.halfway_offsets = None if offsets is None else np.asarray(offsets) * MM
+        self.volume = volume
+        self._draw_volume()
+
+    def clear_resection_volume(self, inputs: dict) -> None:
+        """Undone: the recorded parameters stay in the sliders as the draft."""
+        self.volume = None
+        self._draw_volume()
+
+    def draw_resection(self, resection, inputs: dict) -> None:
+        s, p = self.scene, self.panel
+        surface = resection.surface
+        wound = np.zeros(len(surface.faces), dtype=bool)
+        wound[np.asarray(resection.wound_faces)] = True
+        vm = resection.voxel_mesh
+        with self.client.atomic():
+            draw.draw_surface(s, "/postop/tongue", surface.vertices, surface.faces)
+            self._apply_opacity()
+            draw.draw_selection(
+                s, "/postop/wound", surface.vertices, surface.faces, wound, color=draw.WOUND
+            )
+            draw.draw_fe_mesh(
+                s,
+                "/postop/fe_mesh",
+                vm.mesh.nodes,
+                vm.mesh.boundary_quads(),
+                visible=p.show_fe_mesh.value,
+            )
+        p.outcome_info.content = (
+            f"Resected {resection.removed_volume / MM**3:.0f} mm³ of "
+            f"{resection.original_volume / MM**3:.0f} mm³; new FE mesh "
+            f"{vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm."
+        )
+        if p.view_mode.value == "pre-op":
+            p.view_mode.value = "side by side"
+            self._apply_view_mode()
+
+    def clear_resection(self, inputs: dict) -> None:
+        for name in ("/postop/tongue", "/postop/wound", "/postop/fe_mesh"):
+            self.scene.remove_by_name(name)
+        self.panel.outcome_info.content = ""
+
+    # muscles
+
+    def _draw_muscles(self) -> None:
+        from app.ui.muscle_glyphs import element_glyphs
+        from sim.muscles.elements import element_muscles
+        from sim.muscles.model import builtin_field
+
+        if "preop" not in self.done():
+            return
+        note = self.client.add_notification(
+            "Muscle directions",
+            "sampling the muscle field onto the FE mesh…",
+            loading=True,
+            with_close_button=False,
+        )
+        try:
+            voxel = self.session.value("preop").voxel
+            glyphs = element_glyphs(voxel, element_muscles(voxel, builtin_field()))
+            with self.client.atomic():
+                self.muscles = draw.draw_muscles(self.scene, "/preop/muscles", glyphs)
+                self._apply_muscle_visibility()
+        finally:
+            note.remove()
+
+    def _clear_muscles(self) -> None:
+        self.scene.remove_by_name("/preop/muscles")
+        self.muscles = {}
+
+    def _apply_muscle_visibility(self) -> None:
+        p = self.panel
+        for name, handle in self.muscles.items():
+            handle.visible = p.show_muscles.value and p.muscle_groups[group_of(name)].value
+
+    # input
+
+    def _on_tongue_click(self, event) -> None:
+        """Click on the pre-op tongue, or on what covers it (viser thread): the point is where
+        the click's ray first meets the tongue surface, added on the painter."""
+        origin, direction = event.ray_origin, event.ray_direction
+
+        def task() -> None:
+            surface = self.session.values("preop")["preop"].surface
+            hit = draw.ray_hit(surface, origin, direction)
+            if hit is not None:
+                self.add_point(hit[0])
+
+        self.act("add a point", task)
+
+    def _bind(self) -> None:
+        p, s = self.panel, self.scene
+
+        def visibility(checkbox, *names):
+            def update(_event) -> None:
+                for name in names:
+                    handle = s.get_handle_by_name(name)
+                    if handle is not None:
+                        handle.visible = checkbox.value
+
+            checkbox.on_update(update)
 
         visibility(p.show_tongue, "/preop/tongue")
-        visibility(p.show_fe_mesh, "/preop/fe_mesh")
+        visibility(p.show_fe_mesh, "/preop/fe_mesh", "/postop/fe_mesh")
         visibility(p.show_attachments, "/preop/attachments")
         visibility(p.show_palate, "/palate")
 
-        def update_muscles(_event=None) -> None:
-            with self.client.atomic():
-                for name, handle in self.muscles.items():
-                    group = self.preop.glyphs.groups[self.preop.glyphs.bundle_names.index(name)]
-                    handle.visible = p.show_muscles.value and p.muscle_groups[group].value
+        @p.show_muscles.on_update
+        def _(_event) -> None:
+            if p.show_muscles.value and not self.muscles:
+                self.painter.post("muscles", self._draw_muscles)
+            else:
+                self.painter.post("muscle-visibility", self._apply_muscle_visibility)
 
-        p.show_muscles.on_update(update_muscles)
         for box in p.muscle_groups.values():
-            box.on_update(update_muscles)
+            box.on_update(
+                lambda _e: self.painter.post("muscle-visibility", self._apply_muscle_visibility)
+            )
 
-    # errors
+        p.view_mode.on_update(lambda _e: self.painter.post("view", self._apply_view_mode))
+        p.tongue_opacity.on_update(lambda _e: self._apply_opacity())
 
-    def notify_error(self, title: str, exc: BaseException) -> None:
-        """Show a backend error as a readable notification (the traceback goes to the log)."""
-        traceback.print_exception(exc)
-        self.client.add_notification(title, str(exc), color="red", auto_close_seconds=10.0)
+        @p.element_volume.on_update
+        def _(_event) -> None:
+            self.act("change the element size", self._rebuild_preop)
+
+        @p.undo_point.on_click
+        def _(_event) -> None:
+            self.act("undo the point", self._undo_point)
+
+        @p.clear_points.on_click
+        def _(_event) -> None:
+            self.act("clear the points", self._clear_points)
+
+        for slider in (p.apex_depth_mm, p.halfway_scale, p.halfway_depth_mm):
+            slider.on_update(lambda _e: self.painter.post("preview", self.refresh_draft))
+        p.halfway_index.on_update(lambda _e: self.painter.post("preview", self.refresh_draft))
+        p.show_handles.on_update(lambda _e: self.painter.post("preview", self.refresh_draft))
+
+        @p.resect.on_click
+        def _(_event) -> None:
+            self.act("resect", self._resect)
+
+        @p.undo_step.on_click
+        def _(_event) -> None:
+            self.act("undo", self.session.undo)
+
+        @p.cancel.on_click
+        def _(_event) -> None:
+            self.act("cancel", self._cancel)
+
+        @p.save_plan.on_click
+        def _(event) -> None:
+            self.act("save the plan", lambda: self._save_plan(event.client))
+
+        @p.load_plan.on_upload
+        def _(_event) -> None:
+            upload = p.load_plan.value
+            self.act("load the plan", lambda: self._load_plan(upload.name, upload.content))
+
+        @p.download_meshes.on_click
+        def _(event) -> None:
+            self.act("download the meshes", lambda: self._download_meshes(event.client))
+
+        @p.download_report.on_click
+        def _(event) -> None:
+            self.act("download the results", lambda: self._download_results(event.client))
+
+    def _undo_point(self) -> None:
+        if "delineation" in self.done():
+            raise ValueError("the delineation is recorded; undo the steps back to it to edit it")
+        if self.points:
+            self.points.pop()
+            self.halfway_offsets = None
+        self.refresh_draft()
+
+    def _clear_points(self) -> None:
+        if "delineation" in self.done():
+            raise ValueError("the delineation is recorded; undo the steps back to it to edit it")
+        self.points = []
+        self.halfway_offsets = None
+        self.refresh_draft()
+
+    def _resect(self) -> None:
+        """Record the draft delineation and volume (light steps, in order) and start the
+        resection job."""
+        done = [st["step"] for st in self.session.state()["steps"]]
+        if "delineation" not in done:
+            self.session.run_step("delineation", {"points_mm": self._points_mm()})
+        if "resection_volume" not in done:
+            self.session.run_step("resection_volume", self.volume_inputs())
+        self.session.run_step("resection", {}, wait=False)
+
+    def _apply_opacity(self) -> None:
+        value = float(self.panel.tongue_opacity.value)
+        for name in ("/preop/tongue", "/postop/tongue"):
+            handle = self.scene.get_handle_by_name(name)
+            if handle is not None:
+                handle.opacity = None if value >= 1.0 else value
+
+    def _apply_view_mode(self) -> None:
+        mode = self.panel.view_mode.value
+        pre = self.scene.get_handle_by_name("/preop")
+        plan = self.scene.get_handle_by_name("/plan")
+        post = self.scene.get_handle_by_name("/postop")
+        with self.client.atomic():
+            pre.visible = plan.visible = mode != "post-op"
+            post.visible = mode != "pre-op"
+            post.position = self.beside if mode == "side by side" else (0.0, 0.0, 0.0)
+            position, look_at = draw.view_of(
+                self.frame_bounds, self.beside if mode == "side by side" else None
+            )
+            self.client.camera.position = position
+            self.client.camera.look_at = look_at
+
+    def _rebuild_preop(self) -> None:
+        volume = float(self.panel.element_volume.value)
+        state = self.session.state()
+        if [st["step"] for st in state["steps"]] != ["preop"]:
+            raise ValueError("undo back to the pre-op model to change the element size")
+        if state["steps"][0]["inputs"].get("element_volume_mm3") == volume:
+            return
+        self.session.undo()
+        self.session.run_step("preop", {"element_volume_mm3": volume}, wait=False)
+
+    def _cancel(self) -> None:
+        job = self.session.state()["active_job"]
+        if job is None:
+            raise ValueError("no step is running")
+        self.session.cancel(job["job_id"])
+
+    def _save_plan(self, client: viser.ClientHandle) -> None:
+        data = json.dumps(self.session.plan(), indent=2).encode()
+        client.send_file_download("glossplan-plan.json", data, save_immediately=True)
+
+    def _load_plan(self, name: str, content: bytes) -> None:
+        try:
+            case = json.loads(content.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{name} is not a JSON case file: {exc}") from None
+        self.session.replay(case)
+
+    def _download_meshes(self, client: viser.ClientHandle) -> None:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            for item in self.session.exports():
+                fmt = "stl" if "stl" in item["formats"] else item["formats"][0]
+                data, _ = self.session.export(item["step"], item["artifact"], fmt)
+                z.writestr(f"{item['step']}_{item['artifact']}_mm.{fmt}", data)
+        client.send_file_download("glossplan-meshes.zip", buf.getvalue(), save_immediately=True)
+
+    def _download_results(self, client: viser.ClientHandle) -> None:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("results.json", json.dumps(self.session.results(), indent=2))
+            z.writestr("results.csv", self.session.results_csv())
+        client.send_file_download("glossplan-results.zip", buf.getvalue(), save_immediately=True)
+
+
+@dataclass(frozen=True)
+class StepDrawer:
+    """How a tab draws the value of a recorded plan step, and takes it back when the step is
+    undone or replaced (both get the step's recorded inputs)."""
+
+    draw: Callable[[TabView, Any, dict], None]
+    clear: Callable[[TabView, dict], None]
+
+
+DRAWERS: dict[str, StepDrawer] = {
+    "preop": StepDrawer(TabView.draw_preop, TabView.clear_preop),
+    "delineation": StepDrawer(TabView.draw_delineation, TabView.clear_delineation),
+    "resection_volume": StepDrawer(TabView.draw_resection_volume, TabView.clear_resection_volume),
+    "resection": StepDrawer(TabView.draw_resection, TabView.clear_resection),
+}
 
 
 def start_ui(
-    manager=None, host: str = "127.0.0.1", port: int = 8080, *, verbose: bool = False
+    manager: SessionManager, host: str = "127.0.0.1", port: int = 8080, *, verbose: bool = False
 ) -> viser.ViserServer:
-    """Start the planner UI on ``host:port`` and return the running server (``.stop()`` it).
+    """Start the planner UI on ``host:port`` on ``manager`` and return the running server
+    (``server.stop()`` ends it). Each browser tab that connects gets its own new session."""
+    from sim.tongue import preop_surface
 
-    ``manager`` is the session manager every tab creates its session with."""
-    preop = builtin_preop_view()
     server = viser.ViserServer(host=host, port=port, label="glossplan", verbose=verbose)
     server.scene.set_up_direction("+z")
-    position, look_at = draw.view_of(preop.bounds)
+    position, look_at = draw.view_of(preop_surface().bounds)
     server.initial_camera.position = position
     server.initial_camera.look_at = look_at
     server.initial_camera.up = (0.0, 0.0, 1.0)
@@ -99,11 +785,13 @@ def start_ui(
 
     @server.on_client_connect
     def _(client: viser.ClientHandle) -> None:
-        tabs[client.client_id] = TabView(client, preop, manager)
+        tabs[client.client_id] = TabView(client, manager)
 
     @server.on_client_disconnect
     def _(client: viser.ClientHandle) -> None:
-        tabs.pop(client.client_id, None)
+        view = tabs.pop(client.client_id, None)
+        if view is not None:
+            view.close()
 
-    server.tabs = tabs  # the live views, by client id (read by tests)
+    server.tabs = tabs  # the live tab views by client id, for tests and diagnostics
     return server

@@ -1,14 +1,15 @@
-"""Muscle directions as glyphs: one short cylinder per element, coloured by muscle group (paper
-Figure 2). A value built from the reference model's bundle elements and fibre segments."""
+"""Muscle directions as glyphs: one short cylinder per element muscle entry, coloured by muscle
+group (paper Figure 2). A value built from a voxel mesh's element muscles
+(:func:`sim.muscles.elements.element_muscles`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from sim.reference import ReferenceModel, hex_volumes
+from sim.muscles.elements import ElementMuscles
+from sim.voxel import VoxelMesh
 
 GROUP_COLOURS: dict[str, tuple[int, int, int]] = {
     "GGP": (31, 119, 180),
@@ -26,19 +27,24 @@ GROUP_COLOURS: dict[str, tuple[int, int, int]] = {
 """RGB colour of each muscle group (both sides share a colour)."""
 
 
+def group_of(bundle: str) -> str:
+    """The muscle group of a bundle name (``GGP_L`` -> ``GGP``, ``SL`` -> ``SL``)."""
+    return bundle.rsplit("_", 1)[0] if bundle.endswith(("_L", "_R")) else bundle
+
+
 @dataclass(frozen=True)
 class MuscleGlyphs:
     """Element muscle directions for display.
 
     ``centres``: (n, 3) float, m; ``directions``: (n, 3) float, unit; ``bundle``: (n,) int into
-    ``bundle_names``; ``groups``: the group of each bundle name; ``length``: glyph length, m.
+    ``bundle_names``; ``length``: glyph length, m. An element that carries several bundles has
+    one glyph per bundle.
     """
 
     centres: np.ndarray
     directions: np.ndarray
     bundle: np.ndarray
     bundle_names: tuple[str, ...]
-    groups: tuple[str, ...]
     length: float
 
     def of_bundle(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -51,28 +57,16 @@ class MuscleGlyphs:
         return self.centres[keep], self.directions[keep]
 
 
-def reference_glyphs(ref: ReferenceModel) -> MuscleGlyphs:
-    """Glyphs at the centroids of every bundle element of the reference model; each element takes
-    the direction of its bundle's fibre segment whose midpoint is nearest to the centroid."""
-    centroids = ref.nodes[ref.hexes].mean(axis=1)
-    centres, directions, bundle = [], [], []
-    for k, m in enumerate(ref.muscles):
-        seg = m.segments
-        a, b = ref.nodes[seg[:, 0]], ref.nodes[seg[:, 1]]
-        d = b - a
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        _, nearest = cKDTree(0.5 * (a + b)).query(centroids[m.elements])
-        centres.append(centroids[m.elements])
-        directions.append(d[nearest])
-        bundle.append(np.full(len(m.elements), k))
-    edge = np.cbrt(np.median(hex_volumes(ref.nodes, ref.hexes)))
+def element_glyphs(voxel: VoxelMesh, muscles: ElementMuscles) -> MuscleGlyphs:
+    """Glyphs at the centroids of the elements that carry muscle, along their fibres, 0.8 of an
+    element edge long."""
+    centroids = voxel.mesh.centroids()
     return MuscleGlyphs(
-        centres=np.concatenate(centres),
-        directions=np.concatenate(directions),
-        bundle=np.concatenate(bundle),
-        bundle_names=tuple(m.name for m in ref.muscles),
-        groups=tuple(m.group for m in ref.muscles),
-        length=0.8 * float(edge),
+        centres=centroids[muscles.element],
+        directions=np.asarray(muscles.direction, dtype=float),
+        bundle=np.asarray(muscles.bundle),
+        bundle_names=tuple(muscles.bundle_names),
+        length=0.8 * float(voxel.spacing),
     )
 
 

@@ -15,13 +15,22 @@ from app.ui.muscle_glyphs import GROUP_COLOURS
 VIEW_MODES = ("pre-op", "post-op", "side by side")
 
 
-@dataclass(frozen=True)
-class VolumeRanges:
-    """Slider ranges and defaults of the resection-volume parameters (mm, scale factor)."""
+ELEMENT_VOLUMES_MM3 = ("16", "39", "141")
+"""FE element volumes offered for the pre-op model, mm^3 (the paper's three)."""
 
-    apex_depth_mm: tuple[float, float, float] = (2.0, 25.0, 8.0)
-    halfway_scale: tuple[float, float, float] = (0.2, 1.5, 0.8)
-    halfway_depth_mm: tuple[float, float, float] = (0.5, 20.0, 4.0)
+
+def volume_sliders() -> dict[str, tuple[float, float, float, float]]:
+    """(min, max, step, default) of the resection-volume sliders, in mm (the scale has no
+    unit), from :data:`sim.resection.volume.PARAMETER_RANGES` and the parameter defaults."""
+    from sim.resection.volume import PARAMETER_RANGES, ResectionParams
+
+    d = ResectionParams()
+    out = {}
+    for name, step in (("apex_depth", 0.5), ("halfway_scale", 0.05), ("halfway_depth", 0.5)):
+        lo, hi = PARAMETER_RANGES[name]
+        unit = 1.0 if name == "halfway_scale" else 1e3
+        out[name] = (lo * unit, hi * unit, step, getattr(d, name) * unit)
+    return out
 
 
 @dataclass(frozen=True)
@@ -29,7 +38,9 @@ class Panel:
     """Handles of one tab's GUI elements."""
 
     status: viser.GuiMarkdownHandle
+    element_volume: viser.GuiDropdownHandle
     show_tongue: viser.GuiCheckboxHandle
+    tongue_opacity: viser.GuiSliderHandle
     show_fe_mesh: viser.GuiCheckboxHandle
     show_attachments: viser.GuiCheckboxHandle
     show_palate: viser.GuiCheckboxHandle
@@ -43,6 +54,7 @@ class Panel:
     halfway_scale: viser.GuiSliderHandle
     halfway_depth_mm: viser.GuiSliderHandle
     show_handles: viser.GuiCheckboxHandle
+    halfway_index: viser.GuiSliderHandle
     resect: viser.GuiButtonHandle
     suture: viser.GuiButtonHandle
     build_postop: viser.GuiButtonHandle
@@ -55,6 +67,7 @@ class Panel:
     run_maneuvers: viser.GuiButtonHandle
     chart: viser.GuiImageHandle
     table: viser.GuiMarkdownHandle
+    outcome_info: viser.GuiMarkdownHandle
     save_plan: viser.GuiButtonHandle
     load_plan: viser.GuiUploadButtonHandle
     download_meshes: viser.GuiButtonHandle
@@ -72,18 +85,19 @@ def legend_html(groups: tuple[str, ...]) -> str:
     return f'<div style="font-size:0.8em;line-height:1.4">{items}</div>'
 
 
-def build_panel(
-    gui: viser.GuiApi, groups: tuple[str, ...], ranges: VolumeRanges | None = None
-) -> Panel:
+def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
     """Create the panel of one tab in ``gui`` (a client's ``client.gui``)."""
     import numpy as np
 
-    ranges = ranges or VolumeRanges()
+    sliders = volume_sliders()
     gui.configure_theme(control_layout="floating", control_width="medium", dark_mode=False)
     status = gui.add_markdown("**glossplan**: connecting to a new session…")
 
     with gui.add_folder("View"):
         show_tongue = gui.add_checkbox("Tongue surface", True)
+        tongue_opacity = gui.add_slider(
+            "Tongue opacity", 0.2, 1.0, 0.05, 1.0, hint="see the resection volume inside"
+        )
         show_fe_mesh = gui.add_checkbox("FE mesh", False, hint="outer edges of the hex mesh")
         show_attachments = gui.add_checkbox(
             "Attachments", True, hint="fixed nodes: jaw (blue) and hyoid (green)"
@@ -91,6 +105,12 @@ def build_panel(
         show_palate = gui.add_checkbox("Palate", True)
         show_muscles = gui.add_checkbox("Muscle directions", False)
         view_mode = gui.add_dropdown("Show", VIEW_MODES, initial_value="pre-op")
+        element_volume = gui.add_dropdown(
+            "FE element (mm³)",
+            ELEMENT_VOLUMES_MM3,
+            initial_value="16",
+            hint="volume of each hex element of the FE mesh",
+        )
 
     with gui.add_folder("Muscles", expand_by_default=False):
         gui.add_html(legend_html(groups))
@@ -102,13 +122,14 @@ def build_panel(
         clear_points = gui.add_button("Clear points", icon=viser.Icon.TRASH)
 
     with gui.add_folder("Resection volume"):
-        apex_depth_mm = gui.add_slider("Apex depth (mm)", *_range(ranges.apex_depth_mm, 0.5))
-        halfway_scale = gui.add_slider("Halfway scale", *_range(ranges.halfway_scale, 0.05))
-        halfway_depth_mm = gui.add_slider(
-            "Halfway depth (mm)", *_range(ranges.halfway_depth_mm, 0.5)
-        )
+        apex_depth_mm = gui.add_slider("Apex depth (mm)", *sliders["apex_depth"])
+        halfway_scale = gui.add_slider("Halfway scale", *sliders["halfway_scale"])
+        halfway_depth_mm = gui.add_slider("Halfway depth (mm)", *sliders["halfway_depth"])
         show_handles = gui.add_checkbox(
             "Drag handles", True, hint="drag the apex and halfway handles in the scene"
+        )
+        halfway_index = gui.add_slider(
+            "Halfway vertex #", 0, 1, 1, 0, hint="which halfway vertex Phw(i) the handle moves"
         )
 
     with gui.add_folder("Plan steps"):
@@ -119,8 +140,9 @@ def build_panel(
         cancel = gui.add_button("Cancel", icon=viser.Icon.PLAYER_STOP, color="red")
         progress_label = gui.add_markdown("")
         progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+        outcome_info = gui.add_markdown("")
 
-    with gui.add_folder("Fibrosis"):
+    with gui.add_folder("Fibrosis", expand_by_default=False):
         fibrosis_extent_mm = gui.add_slider(
             "Extent (mm)", 0.0, 20.0, 0.5, 7.0, marks=((7.0, "7"), (14.0, "14"))
         )
@@ -128,12 +150,12 @@ def build_panel(
             "Stiffness factor", ("1", "6", "12", "24"), initial_value="6"
         )
 
-    with gui.add_folder("Outcome"):
+    with gui.add_folder("Outcome", expand_by_default=False):
         run_maneuvers = gui.add_button("Run maneuvers", icon=viser.Icon.PLAYER_PLAY)
         chart = gui.add_image(np.full((8, 8, 3), 255, np.uint8), visible=False)
         table = gui.add_markdown("")
 
-    with gui.add_folder("Plan file"):
+    with gui.add_folder("Plan file", expand_by_default=False):
         save_plan = gui.add_button("Save plan", icon=viser.Icon.DEVICE_FLOPPY)
         load_plan = gui.add_upload_button(
             "Load plan", icon=viser.Icon.UPLOAD, mime_type="application/json"
@@ -143,7 +165,9 @@ def build_panel(
 
     return Panel(
         status=status,
+        element_volume=element_volume,
         show_tongue=show_tongue,
+        tongue_opacity=tongue_opacity,
         show_fe_mesh=show_fe_mesh,
         show_attachments=show_attachments,
         show_palate=show_palate,
@@ -157,6 +181,7 @@ def build_panel(
         halfway_scale=halfway_scale,
         halfway_depth_mm=halfway_depth_mm,
         show_handles=show_handles,
+        halfway_index=halfway_index,
         resect=resect,
         suture=suture,
         build_postop=build_postop,
@@ -169,16 +194,12 @@ def build_panel(
         run_maneuvers=run_maneuvers,
         chart=chart,
         table=table,
+        outcome_info=outcome_info,
         save_plan=save_plan,
         load_plan=load_plan,
         download_meshes=download_meshes,
         download_report=download_report,
     )
-
-
-def _range(spec: tuple[float, float, float], step: float) -> tuple[float, float, float, float]:
-    lo, hi, default = spec
-    return lo, hi, step, default
 
 
 def set_enabled(button: viser.GuiButtonHandle, enabled: bool, why_not: str) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 import trimesh
 import viser
 
-from app.ui.muscle_glyphs import GROUP_COLOURS, MuscleGlyphs, z_to_direction_wxyz
+from app.ui.muscle_glyphs import GROUP_COLOURS, MuscleGlyphs, group_of, z_to_direction_wxyz
 
 MM_PER_M = 1e3
 """Scene units (mm) per metre."""
@@ -36,6 +36,7 @@ FORCE = (230, 60, 20)
 TARGET = (20, 20, 200)
 FIBROSIS = (128, 128, 128)
 FE_MESH = (90, 60, 60)
+WOUND = (150, 40, 60)
 
 
 def to_mm(points_m: np.ndarray) -> np.ndarray:
@@ -106,7 +107,7 @@ def draw_points(
     size_mm: float = 1.5,
     visible: bool = True,
 ) -> viser.PointCloudHandle:
-    """Dots at ``points`` (P, 3) m."""
+    """Flat round dots of ``size_mm`` at ``points`` (P, 3) m."""
     pts = to_mm(np.reshape(points, (-1, 3)))
     return scene.add_point_cloud(
         name,
@@ -114,6 +115,7 @@ def draw_points(
         np.asarray(color, dtype=np.uint8),
         point_size=size_mm,
         point_shape="circle",
+        point_shading="flat",
         precision="float32",
         visible=visible,
     )
@@ -124,8 +126,8 @@ def draw_attachments(
 ) -> tuple[viser.PointCloudHandle, viser.PointCloudHandle]:
     """Fixed jaw (blue) and hyoid (green) attachment nodes, (a, 3) and (b, 3) m."""
     return (
-        draw_points(scene, f"{root}/jaw", jaw, JAW, size_mm=2.0, visible=visible),
-        draw_points(scene, f"{root}/hyoid", hyoid, HYOID, size_mm=2.0, visible=visible),
+        draw_points(scene, f"{root}/jaw", jaw, JAW, size_mm=1.2, visible=visible),
+        draw_points(scene, f"{root}/hyoid", hyoid, HYOID, size_mm=1.2, visible=visible),
     )
 
 
@@ -141,7 +143,7 @@ def draw_muscles(
     """One batched node of cylinders per bundle, ``{root}/{bundle}``, coloured by group."""
     cyl = glyph_cylinder(glyphs.length)
     handles = {}
-    for name, group in zip(glyphs.bundle_names, glyphs.groups, strict=True):
+    for name in glyphs.bundle_names:
         centres, directions = glyphs.of_bundle(name)
         if len(centres) == 0:
             continue
@@ -151,7 +153,7 @@ def draw_muscles(
             cyl.faces,
             batched_wxyzs=z_to_direction_wxyz(directions),
             batched_positions=to_mm(centres),
-            batched_colors=np.asarray(GROUP_COLOURS[group], dtype=np.uint8),
+            batched_colors=np.asarray(GROUP_COLOURS[group_of(name)], dtype=np.uint8),
             lod="off",
             cast_shadow=False,
             receive_shadow=False,
@@ -173,7 +175,7 @@ def draw_delineation(scene: viser.SceneApi, root: str, points: np.ndarray) -> No
         scene.remove_by_name(f"{root}/points")
         scene.remove_by_name(f"{root}/chain")
         return
-    draw_points(scene, f"{root}/points", points, DELINEATION, size_mm=2.0)
+    draw_points(scene, f"{root}/points", points, DELINEATION, size_mm=1.4)
     if len(points) >= 2:
         scene.add_line_segments(
             f"{root}/chain",
@@ -204,13 +206,16 @@ def draw_selection(
     vertices: np.ndarray,
     faces: np.ndarray,
     face_mask: np.ndarray,
+    *,
+    color: tuple[int, int, int] = SELECTION,
 ) -> viser.MeshHandle | None:
-    """Highlight the selected faces of a surface (removes the highlight when none is)."""
+    """Highlight the faces of a surface where ``face_mask`` (F,) is true (removes the
+    highlight when none is)."""
     if not np.any(face_mask):
         scene.remove_by_name(name)
         return None
     v, f = lifted_patch(np.asarray(vertices, float), faces, face_mask, 0.15e-3)
-    return scene.add_mesh_simple(name, to_mm(v), f.astype(np.uint32), color=SELECTION)
+    return scene.add_mesh_simple(name, to_mm(v), f.astype(np.uint32), color=color)
 
 
 def draw_resection_volume(
@@ -291,11 +296,42 @@ def ray_hit(surface: trimesh.Trimesh, origin_mm, direction) -> tuple[np.ndarray,
     return locations[k], int(tri[k])
 
 
-def view_of(bounds_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(camera position, look-at point) in mm that frame a box (2, 3) m from the front-left and
-    above: the tongue tip (small x) faces the viewer, the left side (y < 0) is visible."""
+VIEW_DIRECTION = np.array([-0.55, -0.75, 0.37]) / np.linalg.norm([-0.55, -0.75, 0.37])
+"""From the scene centre towards the default camera: front-left and above."""
+
+
+def view_of(
+    bounds_m: np.ndarray, beside_mm: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(camera position, look-at point) in mm that frame a box (2, 3) m, and its copy moved
+    by ``beside_mm`` (3,) if given, from :data:`VIEW_DIRECTION`: the tongue tip (small x)
+    faces the viewer, the left side (y < 0) is visible."""
     lo, hi = to_mm(bounds_m).astype(float)
     centre = 0.5 * (lo + hi)
     size = float(np.linalg.norm(hi - lo))
-    direction = np.array([-0.55, -0.75, 0.37])
-    return centre + 1.1 * size * direction / np.linalg.norm(direction), centre
+    if beside_mm is not None:
+        centre = centre + 0.5 * np.asarray(beside_mm, dtype=float)
+        size += float(np.linalg.norm(beside_mm))
+    return centre + 0.95 * size * VIEW_DIRECTION, centre
+
+
+def beside_offset(bounds_m: np.ndarray) -> np.ndarray:
+    """(3,) mm: where to move a second copy of a box (2, 3) m so that it stands to the right
+    of the first in the default view, a little apart (horizontal, across the view)."""
+    right = np.cross(-VIEW_DIRECTION, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    extent = float(np.abs(to_mm(bounds_m[1] - bounds_m[0]) @ right))
+    return 1.15 * extent * right
+
+
+def configure_lighting(scene: viser.SceneApi) -> None:
+    """Direct lights without an environment map or shadows: an image-based environment costs
+    seconds per first frame on software WebGL, and shadows add nothing to a single organ. A
+    hemisphere light (warm sky, dark ground) and an ambient fill keep the shaded sides
+    readable."""
+    scene.configure_environment_map(None)
+    scene.configure_default_lights(True, cast_shadow=False)
+    scene.add_light_hemisphere(
+        "/lights/hemisphere", sky_color=(255, 250, 240), ground_color=(90, 80, 80), intensity=1.2
+    )
+    scene.add_light_ambient("/lights/ambient", intensity=0.6)
