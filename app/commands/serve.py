@@ -34,7 +34,14 @@ def start_api_service(manager, args) -> Service:
     )
 
 
-STARTERS: tuple[Callable, ...] = (start_api_service,)
+def start_ui_service(manager, args) -> Service:
+    from app.ui.app import start_ui
+
+    server = start_ui(manager, args.host, args.port)
+    return Service("UI", f"http://{args.host}:{server.get_port()}/", server.stop)
+
+
+STARTERS: tuple[Callable, ...] = (start_api_service, start_ui_service)
 """What ``serve`` starts, in order."""
 
 
