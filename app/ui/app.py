@@ -57,7 +57,19 @@ STEP_BUTTONS = (
     StepButton("resection", "resect"),
     StepButton("suture", "suture"),
     StepButton("postop", "build_postop"),
+    StepButton("maneuvers", "run_maneuvers"),
 )
+POSTOP_STAGES = ("resection", "suture", "postop")
+"""Steps whose result is drawn in its own group under ``/postop``; only the latest shows."""
+TONGUES = (
+    "/preop/tongue",
+    "/postop/resected/tongue",
+    "/postop/sutured/tongue",
+    "/postop/suture/tongue",
+    "/postop/model/tongue",
+)
+"""Every tongue surface node (the opacity slider applies to all)."""
+FE_MESHES = ("/preop/fe_mesh", "/postop/resected/fe_mesh", "/postop/model/fe_mesh")
 
 
 def _no_progress(fraction: float, message: str = "", frame: dict | None = None) -> None:
@@ -92,6 +104,7 @@ class TabView:
         self.draft_error: str | None = None
         self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
+        self._frame_faces: np.ndarray | None = None
         self._state: dict | None = None
         self._dragging = False
         self._actions = count()
@@ -162,6 +175,11 @@ class TabView:
             self.painter.post("job", lambda: self._show_job(job))
         elif kind == "plan":
             self.painter.post("plan", self.sync_plan)
+        elif kind == "frame":
+            frame = event["frame"]
+            if "surface_faces" in frame:  # only the first frame has them: keep them now
+                self._frame_faces = np.asarray(frame["surface_faces"], dtype=np.uint32)
+            self.painter.post("frame", lambda: self._draw_frame(frame))
 
     def _show_job(self, job: dict) -> None:
         p = self.panel
@@ -180,6 +198,9 @@ class TabView:
                 self.notify(f"{label} failed", job["error"] or "failed")
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
+            if status != "done" and job["step"] == "suture":
+                self.scene.remove_by_name("/postop/suture")
+                self._show_latest_postop()
         self._state = self.session.state()
         self._update_controls()
 
@@ -200,6 +221,7 @@ class TabView:
             for name in new:
                 DRAWERS[name].draw(self, values[name], done[name])
                 self.drawn[name] = done[name]
+        self._show_latest_postop()
         self.refresh_draft()
         self._update_controls()
 
@@ -244,15 +266,17 @@ class TabView:
         set_enabled(p.download_meshes, bool(done), "no step is done yet")
         set_enabled(p.save_plan, bool(done), "no step is done yet")
         for control in (p.fibrosis_extent_mm, p.fibrosis_stiffness):
-            set_enabled(
-                control,
-                "postop" in self.specs and "postop" not in done and not busy,
-                "not available yet: the planner has no 'postop' step",
-            )
+            if "postop" not in self.specs:
+                why = "not available yet: the planner has no 'postop' step"
+            elif "postop" in done:
+                why = "the post-op model is built; undo it to change its fibrosis"
+            else:
+                why = "wait for the running step" if busy else ""
+            set_enabled(control, not why, why)
         set_enabled(
-            p.run_maneuvers,
-            "maneuvers" in self.specs and not busy,
-            "not available yet: the planner has no 'maneuvers' step",
+            p.download_report,
+            bool(done),
+            "no step is done yet",
         )
 
     # the draft: delineation and resection volume before they are recorded
@@ -508,18 +532,24 @@ class TabView:
         wound[np.asarray(resection.wound_faces)] = True
         vm = resection.voxel_mesh
         with self.client.atomic():
-            draw.draw_surface(s, "/postop/tongue", surface.vertices, surface.faces)
-            self._apply_opacity()
+            s.add_frame("/postop/resected", show_axes=False)
+            draw.draw_surface(s, "/postop/resected/tongue", surface.vertices, surface.faces)
             draw.draw_selection(
-                s, "/postop/wound", surface.vertices, surface.faces, wound, color=draw.WOUND
+                s,
+                "/postop/resected/wound",
+                surface.vertices,
+                surface.faces,
+                wound,
+                color=draw.WOUND,
             )
             draw.draw_fe_mesh(
                 s,
-                "/postop/fe_mesh",
+                "/postop/resected/fe_mesh",
                 vm.mesh.nodes,
                 vm.mesh.boundary_quads(),
                 visible=p.show_fe_mesh.value,
             )
+            self._apply_opacity()
         p.outcome_info.content = (
             f"Resected {resection.removed_volume / MM**3:.0f} mm³ of "
             f"{resection.original_volume / MM**3:.0f} mm³; new FE mesh "
@@ -530,9 +560,139 @@ class TabView:
             self._apply_view_mode()
 
     def clear_resection(self, inputs: dict) -> None:
-        for name in ("/postop/tongue", "/postop/wound", "/postop/fe_mesh"):
-            self.scene.remove_by_name(name)
+        self.scene.remove_by_name("/postop/resected")
         self.panel.outcome_info.content = ""
+
+    def _draw_frame(self, frame: dict) -> None:
+        """One streamed suturing frame: the deforming surface, the point forces as arrows
+        from each point towards its target, the targets as dots, the knots as segments."""
+        s = self.scene
+        faces = self._frame_faces
+        if faces is None:
+            return
+        vertices = np.asarray(frame["surface_vertices_mm"], dtype=np.float32)
+        points = np.asarray(frame["force_points_mm"], dtype=np.float32).reshape(-1, 3)
+        targets = np.asarray(frame["targets_mm"], dtype=np.float32).reshape(-1, 3)
+        knots = np.asarray(frame["knots_mm"], dtype=np.float32).reshape(-1, 2, 3)
+        with self.client.atomic():
+            handle = s.get_handle_by_name("/postop/suture/tongue")
+            if handle is not None and len(handle.vertices) == len(vertices):
+                handle.vertices = vertices
+            else:
+                s.add_frame("/postop/suture", show_axes=False)
+                s.add_mesh_simple("/postop/suture/tongue", vertices, faces, color=draw.TONGUE)
+                self._show_latest_postop()
+                self._apply_opacity()
+            if len(points):
+                s.add_arrows(
+                    "/postop/suture/forces",
+                    np.stack([points, targets], axis=1),
+                    draw.FORCE,
+                    shaft_radius=0.12,
+                    head_radius=0.35,
+                    head_length=0.7,
+                )
+                draw.draw_points(
+                    s, "/postop/suture/targets", targets * MM, draw.TARGET, size_mm=0.8
+                )
+            else:
+                s.remove_by_name("/postop/suture/forces")
+                s.remove_by_name("/postop/suture/targets")
+            if len(knots):
+                s.add_line_segments(
+                    "/postop/suture/knots",
+                    knots,
+                    draw.KNOT,
+                    thickness=3.0,
+                    thickness_units="screen",
+                )
+        self.panel.outcome_info.content = (
+            f"Suturing · {'pulling' if frame['stage'] == 'pull' else 'settling'} · step "
+            f"{frame['step'] + 1} · farthest point {frame['max_target_distance_mm']:.2f} mm "
+            "from its target"
+        )
+
+    def draw_suture(self, result, inputs: dict) -> None:
+        p = self.panel
+        with self.client.atomic():
+            self.scene.remove_by_name("/postop/suture")
+            self.scene.add_frame("/postop/sutured", show_axes=False)
+            draw.draw_surface(self.scene, "/postop/sutured/tongue", result.vertices, result.faces)
+            self._apply_opacity()
+        p.outcome_info.content = (
+            f"Sutured with {result.knot_count} knots; largest gap before closing "
+            f"{result.max_gap_m / MM:.2f} mm; closed volume {result.volume / MM**3:.0f} mm³."
+        )
+
+    def clear_suture(self, inputs: dict) -> None:
+        self.scene.remove_by_name("/postop/sutured")
+        self.scene.remove_by_name("/postop/suture")
+
+    def draw_postop(self, model, inputs: dict) -> None:
+        from app.steps.postop import fibrosis_faces
+
+        s, p = self.scene, self.panel
+        vm = model.voxel
+        p.fibrosis_extent_mm.value = float(inputs["fibrosis_extent_mm"])
+        factor = f"{inputs['fibrosis_factor']:g}"
+        if factor in p.fibrosis_stiffness.options:
+            p.fibrosis_stiffness.value = factor
+        with self.client.atomic():
+            s.add_frame("/postop/model", show_axes=False)
+            draw.draw_surface(s, "/postop/model/tongue", vm.surface_vertices, vm.surface_faces)
+            draw.draw_selection(
+                s,
+                "/postop/model/fibrosis",
+                vm.surface_vertices,
+                vm.surface_faces,
+                fibrosis_faces(model),
+                color=draw.FIBROSIS,
+            )
+            draw.draw_fe_mesh(
+                s,
+                "/postop/model/fe_mesh",
+                vm.mesh.nodes,
+                vm.mesh.boundary_quads(),
+                visible=p.show_fe_mesh.value,
+            )
+            self._apply_opacity()
+        p.outcome_info.content = (
+            f"Post-op model: {vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm, "
+            f"{model.fibrosis_count} fibrotic (grey: within {model.fibrosis_extent / MM:g} mm "
+            f"of the wound, stiffness × {model.fibrosis_factor:g})."
+        )
+
+    def clear_postop(self, inputs: dict) -> None:
+        self.scene.remove_by_name("/postop/model")
+
+    def draw_maneuvers(self, result, inputs: dict) -> None:
+        from app.report import travel_chart_png
+
+        p = self.panel
+        distances = result.distances_mm()
+        p.chart.image = _png_pixels(travel_chart_png(distances))
+        p.chart.visible = True
+        p.table.content = travel_table(distances)
+
+    def clear_maneuvers(self, inputs: dict) -> None:
+        self.panel.chart.visible = False
+        self.panel.table.content = ""
+
+    def _show_latest_postop(self) -> None:
+        """Show only the latest surgical stage under ``/postop`` (a suture in progress counts
+        as the latest)."""
+        groups = {
+            "resection": "/postop/resected",
+            "suture": "/postop/sutured",
+            "postop": "/postop/model",
+        }
+        latest = [groups[n] for n in POSTOP_STAGES if n in self.drawn]
+        if self.scene.get_handle_by_name("/postop/suture") is not None:
+            latest.append("/postop/suture")
+        for name in (*groups.values(), "/postop/suture"):
+            handle = self.scene.get_handle_by_name(name)
+            if handle is not None:
+                handle.visible = bool(latest) and name == latest[-1]
 
     # muscles
 
@@ -595,7 +755,7 @@ class TabView:
             checkbox.on_update(update)
 
         visibility(p.show_tongue, "/preop/tongue")
-        visibility(p.show_fe_mesh, "/preop/fe_mesh", "/postop/fe_mesh")
+        visibility(p.show_fe_mesh, *FE_MESHES)
         visibility(p.show_attachments, "/preop/attachments")
         visibility(p.show_palate, "/palate")
 
@@ -634,6 +794,20 @@ class TabView:
         @p.resect.on_click
         def _(_event) -> None:
             self.act("resect", self._resect)
+
+        @p.suture.on_click
+        def _(_event) -> None:
+            self.act("suture", lambda: self.session.run_step("suture", {}, wait=False))
+
+        @p.build_postop.on_click
+        def _(_event) -> None:
+            self.act("build the post-op model", self._build_postop)
+
+        @p.run_maneuvers.on_click
+        def _(_event) -> None:
+            self.act(
+                "run the maneuvers", lambda: self.session.run_step("maneuvers", {}, wait=False)
+            )
 
         @p.undo_step.on_click
         def _(_event) -> None:
@@ -685,9 +859,17 @@ class TabView:
             self.session.run_step("resection_volume", self.volume_inputs())
         self.session.run_step("resection", {}, wait=False)
 
+    def _build_postop(self) -> None:
+        p = self.panel
+        inputs = {
+            "fibrosis_extent_mm": float(p.fibrosis_extent_mm.value),
+            "fibrosis_factor": float(p.fibrosis_stiffness.value),
+        }
+        self.session.run_step("postop", inputs, wait=False)
+
     def _apply_opacity(self) -> None:
         value = float(self.panel.tongue_opacity.value)
-        for name in ("/preop/tongue", "/postop/tongue"):
+        for name in TONGUES:
             handle = self.scene.get_handle_by_name(name)
             if handle is not None:
                 handle.opacity = None if value >= 1.0 else value
@@ -744,10 +926,18 @@ class TabView:
         client.send_file_download("glossplan-meshes.zip", buf.getvalue(), save_immediately=True)
 
     def _download_results(self, client: viser.ClientHandle) -> None:
+        """The results (JSON, CSV) of the done steps; with the maneuvers done, the patient
+        report too (the same HTML as ``glossplan evaluate``)."""
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-            z.writestr("results.json", json.dumps(self.session.results(), indent=2))
-            z.writestr("results.csv", self.session.results_csv())
+            z.writestr("session.json", json.dumps(self.session.results(), indent=2))
+            z.writestr("session.csv", self.session.results_csv())
+            if "maneuvers" in self.done():
+                from app.evaluate import session_report
+
+                results, html = session_report(self.session)
+                z.writestr("results.json", json.dumps(results, indent=2))
+                z.writestr("report.html", html)
         client.send_file_download("glossplan-results.zip", buf.getvalue(), save_immediately=True)
 
 
@@ -765,7 +955,30 @@ DRAWERS: dict[str, StepDrawer] = {
     "delineation": StepDrawer(TabView.draw_delineation, TabView.clear_delineation),
     "resection_volume": StepDrawer(TabView.draw_resection_volume, TabView.clear_resection_volume),
     "resection": StepDrawer(TabView.draw_resection, TabView.clear_resection),
+    "suture": StepDrawer(TabView.draw_suture, TabView.clear_suture),
+    "postop": StepDrawer(TabView.draw_postop, TabView.clear_postop),
+    "maneuvers": StepDrawer(TabView.draw_maneuvers, TabView.clear_maneuvers),
 }
+
+
+def travel_table(distances: dict[str, dict[str, float]]) -> str:
+    """A markdown table of the travelled distance (mm) per maneuver (rows) and model
+    variant (columns)."""
+    variants = list(next(iter(distances.values()))) if distances else []
+    head = "| maneuver | " + " | ".join(variants) + " |"
+    rule = "|---" * (len(variants) + 1) + "|"
+    rows = [
+        f"| {m} | " + " | ".join(f"{d[v]:.1f}" for v in variants) + " |"
+        for m, d in distances.items()
+    ]
+    return "\n".join(["Travelled distance of the tongue tip, mm", "", head, rule, *rows])
+
+
+def _png_pixels(png: bytes) -> np.ndarray:
+    """(H, W, 3) uint8 pixels of a PNG image."""
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
 def start_ui(

@@ -161,7 +161,11 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
             "Load plan", icon=viser.Icon.UPLOAD, mime_type="application/json"
         )
         download_meshes = gui.add_button("Download meshes", icon=viser.Icon.DOWNLOAD)
-        download_report = gui.add_button("Download report", icon=viser.Icon.FILE_TEXT)
+        download_report = gui.add_button(
+            "Download results and report",
+            icon=viser.Icon.FILE_TEXT,
+            hint="results as JSON and CSV; the HTML report once the maneuvers are done",
+        )
 
     return Panel(
         status=status,

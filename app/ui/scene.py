@@ -37,6 +37,7 @@ TARGET = (20, 20, 200)
 FIBROSIS = (128, 128, 128)
 FE_MESH = (90, 60, 60)
 WOUND = (150, 40, 60)
+KNOT = (20, 120, 20)
 
 
 def to_mm(points_m: np.ndarray) -> np.ndarray:
