@@ -78,19 +78,19 @@ def test_segment_force_is_length_independent(strings):
 
 
 @pytest.mark.parametrize("kind", ["reference", "voxel"])
-def test_string_stiffness_is_minus_the_force_jacobian(kind):
+def test_string_force_derivative_matches_finite_differences(kind):
     model = reference_model() if kind == "reference" else voxel_model(141 * MM3)
     u = np.full(len(model.bundle_names), 0.6)
     forces = model.strings.with_excitation(u)
     rng = np.random.default_rng(3)
     x = model.mesh.nodes + rng.normal(scale=2e-4, size=model.mesh.nodes.shape)
-    f, K = forces.forces(x)
+    f, dfdx = forces.forces(x)
     dx = rng.normal(scale=1e-7, size=x.shape)
     fp, _ = forces.forces(x + dx)
     fm, _ = forces.forces(x - dx)
     tol = 1e-6 * np.abs(fp - fm).max()
-    np.testing.assert_allclose(-(K @ dx.ravel()), (fp - fm).ravel() / 2, atol=tol)
-    np.testing.assert_allclose((K - K.T).toarray(), 0.0, atol=1e-9)
+    np.testing.assert_allclose(dfdx @ dx.ravel(), (fp - fm).ravel() / 2, atol=tol)
+    np.testing.assert_allclose((dfdx - dfdx.T).toarray(), 0.0, atol=1e-9)  # conservative
 
 
 def test_voxel_styloglossus_points_follow_the_voxel_mesh():

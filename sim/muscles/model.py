@@ -17,7 +17,7 @@ by ``1 + 9 a``, ``a`` the summed excitation of the bundles in the element, clipp
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -67,6 +67,18 @@ class TongueModel:
     voxel: VoxelMesh | None = None
 
     @property
+    def discretization(self):
+        """The mesh's precomputed FE data (:class:`sim.fem.assembly.Discretization`), built
+        once per model value and shared by all its solves."""
+        disc = self.__dict__.get("_discretization")
+        if disc is None:
+            from sim.fem.assembly import Discretization
+
+            disc = Discretization(self.mesh)
+            object.__setattr__(self, "_discretization", disc)
+        return disc
+
+    @property
     def groups(self) -> tuple[str, ...]:
         return GROUPS
 
@@ -86,18 +98,10 @@ class TongueModel:
         return 1.0 + STIFFENING_FACTOR * a
 
     def with_stiffening(self, on: bool) -> TongueModel:
-        return TongueModel(
-            self.kind,
-            self.mesh,
-            self.tip,
-            self.bundle_names,
-            self.fibres,
-            self.sigma_max,
-            self.strings,
-            self.members,
-            bool(on),
-            self.voxel,
-        )
+        out = replace(self, activation_stiffening=bool(on))
+        if "_discretization" in self.__dict__:
+            object.__setattr__(out, "_discretization", self.__dict__["_discretization"])
+        return out
 
 
 def muscle_names(bundle_names: tuple[str, ...]) -> tuple[str, ...]:
@@ -255,3 +259,88 @@ def tongue_model(kind: str, element_volume: float | None = None) -> TongueModel:
             raise ValueError(f"a voxel model needs a positive element volume, got {element_volume}")
         return voxel_model(float(element_volume))
     raise ValueError(f"unknown model {kind!r}; use 'reference' or 'voxel'")
+
+
+class MuscleSolveError(RuntimeError):
+    """No equilibrium was found for these excitations (the model is unstable there)."""
+
+
+@dataclass(frozen=True)
+class MuscleResult:
+    """A forward static simulation. ``excitation`` (B,) bundle excitations; ``x`` (N, 3) m;
+    ``tip`` (3,) m; ``static``: the solver's :class:`sim.fem.static.StaticResult` (iterations,
+    residual history, solves with the factorised tangent)."""
+
+    kind: str
+    excitation: np.ndarray
+    gravity: bool
+    x: np.ndarray
+    tip: np.ndarray
+    static: object
+
+    @property
+    def converged(self) -> bool:
+        return bool(self.static.converged)
+
+    @property
+    def iterations(self) -> int:
+        return int(self.static.iterations)
+
+    @property
+    def residual_norms(self) -> tuple[float, ...]:
+        return tuple(self.static.residual_norms)
+
+
+def fe_model(model: TongueModel, excitation: np.ndarray, gravity: bool = True):
+    """The :class:`sim.fem.model.FEModel` of ``model`` at bundle excitations (B,): fibre
+    entries with their bundle's excitation and stress, activation stiffening, gravity."""
+    from sim.fem.model import FEModel, FibreEntries
+
+    u = np.asarray(excitation, dtype=float)
+    f = model.fibres
+    fibres = None
+    if len(f):
+        fibres = FibreEntries(f.element, f.direction, u[f.bundle], model.sigma_max[f.bundle])
+    return FEModel.from_mesh(
+        model.mesh,
+        stiffness_scale=model.stiffness_scale(u),
+        fibres=fibres,
+        gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0),
+        discretization=model.discretization,
+    )
+
+
+def simulate_static(
+    model: TongueModel,
+    excitations: Mapping[str, float],
+    gravity: bool = True,
+    start: np.ndarray | None = None,
+    device: str | None = None,
+    options=None,
+) -> MuscleResult:
+    """Static equilibrium of ``model`` under the named excitations (module docstring), with
+    gravity unless ``gravity=False``. ``start`` (N, 3): initial positions (e.g. the passive
+    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions`. Raises
+    :class:`ExcitationError` for bad excitations and :class:`MuscleSolveError` when no
+    equilibrium is found."""
+    from sim.fem.loads import Loads
+    from sim.fem.static import StaticSolveError, solve_static
+
+    u = model.excitation_vector(excitations)
+    fe = fe_model(model, u, gravity)
+    terms = (model.strings.with_excitation(u),) if u[model.strings.strings.bundle].any() else ()
+    try:
+        res = solve_static(fe, Loads(forces=terms), x0=start, options=options, device=device)
+    except StaticSolveError as exc:
+        active = {n: float(v) for n, v in zip(model.bundle_names, u, strict=True) if v > 0}
+        raise MuscleSolveError(
+            f"{model.kind} model: no equilibrium for excitations {active or 'none'}: {exc}"
+        ) from exc
+    return MuscleResult(
+        kind=model.kind,
+        excitation=u,
+        gravity=bool(gravity),
+        x=res.x,
+        tip=model.tip_position(res.x),
+        static=res,
+    )

@@ -3,8 +3,8 @@
 Every segment pulls its two end points together with the length-independent force
 ``u * max_force`` (ArtiSynth's ``ConstantAxialMuscle``), ``u`` the bundle's excitation. The
 force is conservative: with ``T = u * max_force`` the potential is ``T * L`` (L the segment
-length), the force on end ``a`` is ``T (p_b - p_a) / L`` and the stiffness (minus the force
-Jacobian) of a segment is ``T / L (I - e e^T)`` in the 2x2 block pattern ``[[S, -S], [-S, S]]``.
+length), the force on end ``a`` is ``T (p_b - p_a) / L`` and the stiffness K = -df/dx of a
+segment is ``S = T / L (I - e e^T)`` in the 2x2 block pattern ``[[S, -S], [-S, S]]``.
 
 Force distribution (ArtiSynth ``HexTongueDemo.setVolumeDepMaxForce``, ``scaleByFascicle``):
 each segment first gets ``F_b * v``, with ``F_b`` the bundle force and ``v`` the total volume of
@@ -217,12 +217,14 @@ def bind_strings(
 @dataclass(frozen=True)
 class StringForces:
     """String muscles at fixed segment tensions ``tension`` (S,) N: an extra force term for
-    the solver (``forces(x) -> (f (N, 3), K (3N, 3N) sparse)``, ``K = -df/dx``)."""
+    the solver (:class:`sim.fem.loads.ForceTerm`: ``forces(x) -> (f (N, 3), df/dx (3N, 3N)
+    sparse)``)."""
 
     bound: BoundStrings
     tension: np.ndarray
 
     def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+        """Nodal forces (N, 3), N, and their derivative df/dx = -K (module docstring)."""
         bs = self.bound
         N = bs.node_count
         on = self.tension != 0
@@ -252,5 +254,5 @@ class StringForces:
         cols = 3 * ends[:, None, :, None, None] + np.arange(3)[None, None, None, None, :]
         rows = np.broadcast_to(rows, blocks.shape).ravel()
         cols = np.broadcast_to(cols, blocks.shape).ravel()
-        Km = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(3 * N, 3 * N)).tocsr()
-        return f, Km
+        K = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(3 * N, 3 * N)).tocsr()
+        return f, -K
