@@ -2,17 +2,25 @@
 
 Each step of length dt solves, for the new positions x1 (v1 = (x1 - x0)/dt),
 
-    G(x1) = M (v1 - v0)/dt + C v1 + R(x1; t1) = 0,      C = α M + β K_d
+    G(x1) = M (v1 - v0)/dt + C v1 + R(x1; t1) = 0,      C = α M + β K(x0)
 
 with M the lumped (row-sum) mass matrix, R the static residual of
 :mod:`sim.fem.equilibrium` (internal minus external forces, loads evaluated at t1) and
-Rayleigh damping C = α M + β K_d. K_d is the most recently assembled tangent stiffness as
-of the start of the step (a lagged tangent: it is updated only between steps, so each step
-solves one fixed system, and at least every ``refresh_steps`` steps). The Newton matrix
-M (1/dt² + α/dt) + K + (β/dt) K_d is factorised once and reused across iterations and steps
-for as long as the iterations converge quickly; a stalled iteration triggers a fresh tangent
-and factorisation. With a constant symmetric C, G is the gradient of an incremental
-potential, so the energy line search of :mod:`sim.fem.static` applies.
+Rayleigh damping C = α M + β K(x0), K(x0) the tangent stiffness at the start of the step.
+The stiffness-damping force β K(x0) v1 is evaluated matrix-free as a directional derivative,
+β (R(x0 + h v1) - R(x0)) / h with h |v1|max = 1e-7 element edges (truncation error ~1e-7 relative,
+round-off far below), so it costs one force
+evaluation and no assembly; being taken at the current start state, it stays objective under
+large rotations (a stale K would damp rigid rotation and slow settling badly). C is fixed
+within a step and symmetric, so G is the gradient of an incremental potential and the
+energy line search of :mod:`sim.fem.static` applies.
+
+The Newton matrix M (1/dt² + α/dt) + (1 + β/dt) K(x0) of some step's start x0 is
+factorised and reused across iterations and steps (a chord method) for as long as the
+iterations converge quickly; a stalled iteration refactorises it at the current step's
+start (and, if that is not enough, uses the exact Jacobian at the current iterate), at least
+every ``refresh_steps`` steps. The Newton matrix only steers the iterations: the physics is the
+same whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
 ``threading.Event`` passed as ``stop``.
@@ -53,13 +61,16 @@ class DynamicState:
 
 @dataclass(frozen=True)
 class DynamicsOptions:
-    """``dt`` s; per-step tolerance ‖G‖ <= rtol · max(‖G(predictor)‖, ‖f_gravity‖) + atol;
+    """``dt`` s; per-step tolerance ‖G‖ <= max(rtol ‖G(predictor)‖, ftol ‖f_gravity‖) + atol
+    (each step removes all but ``rtol`` of its initial force imbalance; the imbalance left is
+    carried into the next step's equations, so errors do not accumulate);
     ``max_iterations`` per step; ``reuse_ratio``: keep the factorisation while each
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
     least this often (None: only when needed)."""
 
     dt: float = 0.01
-    rtol: float = 1e-5
+    rtol: float = 1e-3
+    ftol: float = 1e-7
     atol: float = 1e-12
     max_iterations: int = 20
     reuse_ratio: float = 0.25
@@ -114,7 +125,7 @@ def simulate(
     mass_diag = sp.diags(np.repeat(model.node_mass, 3) * (1.0 / dt**2 + alpha / dt))
     f_ref = float(np.linalg.norm(np.where(free, model.gravity_forces(), 0.0)))
     factor = SparseFactor(symmetric=True)
-    tangents: dict[str, sp.csr_matrix] = {}  # "damping": K_d of this step, "latest": newest K
+    edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
     t = float(t0)
     end = None if duration is None else t0 + float(duration)
@@ -126,35 +137,50 @@ def simulate(
             system = EquilibriumSystem(ev, loads_at(t1))
             x_start, v_start = x, v
 
-            def refresh(y, system=system):
+            start_tangent: list = []  # K(x0) once assembled in this step
+
+            def refresh(y, system=system, x_start=x_start, start_tangent=start_tangent):
+                # first at the step start: M(..) + (1 + β/dt) K(x0), whose only mismatch
+                # with the Jacobian M(..) + K(y) + (β/dt) K(x0) is K(y) - K(x0); if that is
+                # not enough, the exact Jacobian at y
+                if not start_tangent:
+                    start_tangent.append(system.tangent(x_start, 1.0))
+                    K0, sym = start_tangent[0]
+                    factor.factorize(mass_diag + (1.0 + beta / dt) * K0, symmetric=sym)
+                    return
+                K0, sym0 = start_tangent[0]
                 K, sym = system.tangent(y, 1.0)
-                tangents["latest"] = K
-                K_d = tangents.get("damping", K)
-                factor.factorize(mass_diag + K + (beta / dt) * K_d, symmetric=sym)
+                factor.factorize(mass_diag + K + (beta / dt) * K0, symmetric=sym and sym0)
 
             if age is None or (opts.refresh_steps and age >= opts.refresh_steps):
-                tangents.pop("damping", None)
                 refresh(x)
                 age = 0
-            # K_d changes only between steps, so that each step's equations are fixed
-            tangents["damping"] = tangents["latest"]
-            K_d = tangents["damping"]
+            r_start = system.residual(x_start, 1.0)[0] if beta else None
 
-            def residual(y, system=system, x_start=x_start, v_start=v_start, K_d=K_d):
+            def residual(
+                y, system=system, x_start=x_start, v_start=v_start, r_start=r_start, t1=t1
+            ):
                 r, valid, _ = system.residual(y, 1.0)
                 v1 = np.where(free, (y - x_start) / dt, 0.0)
                 g = r + mass * ((v1 - v_start) / dt + alpha * v1)
-                if beta:
-                    g = g + beta * (K_d @ v1.reshape(-1)).reshape(-1, 3)
+                speed = float(np.abs(v1).max())
+                if beta and speed > 0.0:
+                    h = 1e-7 * edge / speed
+                    r_h, valid_h, _ = system.residual(x_start + h * v1, 1.0)
+                    if not valid_h:
+                        raise DynamicSolveError(
+                            f"time step to t={t1:.4g} s: an element inverts at the step start"
+                        )
+                    g = g + (beta / h) * (r_h - r_start)
                 return np.where(free, g, 0.0), valid
 
-            y = x + dt * v
+            y = x.copy()
             r, valid = residual(y)
             if not valid:
                 y = x.copy()
                 r, valid = residual(y)
             rn = float(np.linalg.norm(r))
-            tol = opts.rtol * max(rn, f_ref) + opts.atol
+            tol = max(opts.rtol * rn, opts.ftol * f_ref) + opts.atol
             fresh, its = False, 0
             while rn > tol:
                 if its >= opts.max_iterations:

@@ -87,39 +87,80 @@ def mr_stress(F: wp.mat33d, m: MaterialParams):
     return w1 * d1 + w2 * d2
 
 
+@wp.struct
+class MRPoint:
+    """The F-dependent quantities of the Mooney-Rivlin law at one point (computed once per
+    Gauss point, reused for all 24 directional derivatives)."""
+
+    F: wp.mat33d
+    g: wp.mat33d  # F^-T
+    C: wp.mat33d
+    B: wp.mat33d  # F Fᵀ
+    I1: f64
+    I2: f64
+    j23: f64
+    j43: f64
+    dI2: wp.mat33d
+    d1: wp.mat33d  # dĪ1/dF
+    d2: wp.mat33d  # dĪ2/dF
+    w1: f64  # ∂W/∂Ī1
+    w2: f64  # ∂W/∂Ī2
+
+
 @wp.func
-def mr_stress_derivative(F: wp.mat33d, H: wp.mat33d, m: MaterialParams):
-    """Directional derivative dP[H] of :func:`mr_stress`."""
+def mr_point(F: wp.mat33d, m: MaterialParams):
+    """The :class:`MRPoint` of F."""
+    st = MRPoint()
     J = wp.determinant(F)
-    g = wp.transpose(wp.inverse(F))
-    C = wp.transpose(F) * F
-    I1 = wp.trace(C)
-    I2 = f64(0.5) * (I1 * I1 - wp.ddot(C, C))
-    j23 = wp.pow(J, f64(-2.0) / f64(3.0))
-    j43 = j23 * j23
-    dI2 = f64(2.0) * (I1 * F - F * C)
-    d1 = j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * I1 * g)
-    d2 = j43 * (dI2 - (f64(4.0) / f64(3.0)) * I2 * g)
-    a = j23 * I1 - f64(3.0)
-    b = j43 * I2 - f64(3.0)
-    w1 = m.c10 + m.c11 * b + f64(2.0) * m.c20 * a
-    w2 = m.c01 + m.c11 * a + f64(2.0) * m.c02 * b
-    Ht = wp.transpose(H)
-    jh = wp.ddot(g, H)
-    dg = -(g * Ht * g)
-    FH = wp.ddot(F, H)
-    d2I2 = f64(2.0) * (f64(2.0) * FH * F + I1 * H - H * C - F * Ht * F - F * wp.transpose(F) * H)
-    dd1 = -(f64(2.0) / f64(3.0)) * jh * d1 + j23 * (
-        f64(2.0) * H - (f64(4.0) / f64(3.0)) * FH * g - (f64(2.0) / f64(3.0)) * I1 * dg
+    st.F = F
+    st.g = wp.transpose(wp.inverse(F))
+    st.C = wp.transpose(F) * F
+    st.B = F * wp.transpose(F)
+    st.I1 = wp.trace(st.C)
+    st.I2 = f64(0.5) * (st.I1 * st.I1 - wp.ddot(st.C, st.C))
+    st.j23 = wp.pow(J, f64(-2.0) / f64(3.0))
+    st.j43 = st.j23 * st.j23
+    st.dI2 = f64(2.0) * (st.I1 * F - F * st.C)
+    st.d1 = st.j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * st.I1 * st.g)
+    st.d2 = st.j43 * (st.dI2 - (f64(4.0) / f64(3.0)) * st.I2 * st.g)
+    a = st.j23 * st.I1 - f64(3.0)
+    b = st.j43 * st.I2 - f64(3.0)
+    st.w1 = m.c10 + m.c11 * b + f64(2.0) * m.c20 * a
+    st.w2 = m.c01 + m.c11 * a + f64(2.0) * m.c02 * b
+    return st
+
+
+@wp.func
+def mr_stress_derivative(st: MRPoint, j: int, gb: wp.vec3d, m: MaterialParams):
+    """dP[H] of :func:`mr_stress` for the rank-1 direction H = e_j ⊗ gb (the formula of
+    :func:`sim.fem.material.mooney_rivlin_stress_derivative` with H's products expanded)."""
+    eye = wp.identity(n=3, dtype=f64)
+    ej = eye[j]
+    H = wp.outer(ej, gb)
+    ggb = st.g * gb
+    jh = wp.dot(st.g[j], gb)
+    FH = wp.dot(st.F[j], gb)
+    dg = -wp.outer(ggb, st.g[j])
+    d2I2 = f64(2.0) * (
+        f64(2.0) * FH * st.F
+        + st.I1 * H
+        - wp.outer(ej, st.C * gb)
+        - wp.outer(st.F * gb, st.F[j])
+        - wp.outer(st.B[j], gb)
     )
-    dd2 = -(f64(4.0) / f64(3.0)) * jh * d2 + j43 * (
-        d2I2 - (f64(4.0) / f64(3.0)) * wp.ddot(dI2, H) * g - (f64(4.0) / f64(3.0)) * I2 * dg
+    dd1 = -(f64(2.0) / f64(3.0)) * jh * st.d1 + st.j23 * (
+        f64(2.0) * H - (f64(4.0) / f64(3.0)) * FH * st.g - (f64(2.0) / f64(3.0)) * st.I1 * dg
     )
-    h1 = wp.ddot(d1, H)
-    h2 = wp.ddot(d2, H)
+    dd2 = -(f64(4.0) / f64(3.0)) * jh * st.d2 + st.j43 * (
+        d2I2
+        - (f64(4.0) / f64(3.0)) * wp.dot(st.dI2[j], gb) * st.g
+        - (f64(4.0) / f64(3.0)) * st.I2 * dg
+    )
+    h1 = wp.dot(st.d1[j], gb)
+    h2 = wp.dot(st.d2[j], gb)
     dw1 = f64(2.0) * m.c20 * h1 + m.c11 * h2
     dw2 = m.c11 * h1 + f64(2.0) * m.c02 * h2
-    return dw1 * d1 + w1 * dd1 + dw2 * d2 + w2 * dd2
+    return dw1 * st.d1 + st.w1 * dd1 + dw2 * st.d2 + st.w2 * dd2
 
 
 @wp.func
@@ -182,30 +223,54 @@ def stretch_gradient(F: wp.mat33d, a0: wp.vec3d):
     return j13 * wp.outer(a, a0) - (j13 * lam / f64(3.0)) * g
 
 
+@wp.struct
+class FibrePoint:
+    """The F-dependent quantities of one fibre entry at one point."""
+
+    g: wp.mat33d
+    a: wp.vec3d  # F a0 / |F a0|
+    a0: wp.vec3d
+    lam: f64
+    j13: f64
+    lb: f64
+    dlb: wp.mat33d  # dλ̄/dF
+    f: f64
+    df: f64
+
+
 @wp.func
-def fibre_stress_derivative(F: wp.mat33d, H: wp.mat33d, a0: wp.vec3d, f: f64, df: f64):
-    """Directional derivative of the fibre PK1 stress f(λ̄) dλ̄/dF, given f and df/dλ̄."""
-    J = wp.determinant(F)
-    g = wp.transpose(wp.inverse(F))
+def fibre_point(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams):
+    """The :class:`FibrePoint` of F for rest direction a0, excitation u and σmax."""
+    st = FibrePoint()
+    st.g = wp.transpose(wp.inverse(F))
     fa0 = F * a0
-    lam = wp.length(fa0)
-    j13 = wp.pow(J, f64(-1.0) / f64(3.0))
-    lb = j13 * lam
-    a = fa0 / lam
-    aa0 = wp.outer(a, a0)
-    dlb = j13 * aa0 - (lb / f64(3.0)) * g
-    jh = wp.ddot(g, H)
-    dg = -(g * wp.transpose(H) * g)
-    ha0 = H * a0
-    da = (ha0 - a * wp.dot(a, ha0)) / lam
-    hl = wp.ddot(dlb, H)
+    st.lam = wp.length(fa0)
+    st.a = fa0 / st.lam
+    st.a0 = a0
+    st.j13 = wp.pow(wp.determinant(F), f64(-1.0) / f64(3.0))
+    st.lb = st.j13 * st.lam
+    st.dlb = st.j13 * wp.outer(st.a, a0) - (st.lb / f64(3.0)) * st.g
+    ff = fibre_force(F, a0, u, smax, m)
+    st.f = ff[0]
+    st.df = ff[1]
+    return st
+
+
+@wp.func
+def fibre_stress_derivative(st: FibrePoint, j: int, gb: wp.vec3d):
+    """dP[H] of the fibre PK1 stress f(λ̄) dλ̄/dF for H = e_j ⊗ gb."""
+    eye = wp.identity(n=3, dtype=f64)
+    jh = wp.dot(st.g[j], gb)
+    dg = -wp.outer(st.g * gb, st.g[j])
+    da = wp.dot(gb, st.a0) * (eye[j] - st.a * st.a[j]) / st.lam
+    hl = wp.dot(st.dlb[j], gb)
     ddlb = (
-        -(jh * j13 / f64(3.0)) * aa0
-        + j13 * wp.outer(da, a0)
-        - (hl / f64(3.0)) * g
-        - (lb / f64(3.0)) * dg
+        -(jh * st.j13 / f64(3.0)) * wp.outer(st.a, st.a0)
+        + st.j13 * wp.outer(da, st.a0)
+        - (hl / f64(3.0)) * st.g
+        - (st.lb / f64(3.0)) * dg
     )
-    return (df * hl) * dlb + f * ddlb
+    return (st.df * hl) * st.dlb + st.f * ddlb
 
 
 @wp.struct
@@ -308,45 +373,51 @@ def tangent_kernel(
         return
     s = d.scale[e]
     p = s * m.kappa * (tj[0] - f64(1.0))
-    eye = wp.identity(n=3, dtype=f64)
     # volumetric part: (sκ/V) dv⊗dv + p d²v with dv/dx_a = Σ_q w J F^-T ∇N_a
     bv = mat83d()
     Ke = mat2424d()
     for q in range(8):
         F = gauss_F(x, h, e, q)
         w = h.wdv[e, q]
-        J = wp.determinant(F)
-        g = wp.transpose(wp.inverse(F))
+        st = mr_point(F, m)
+        wJ = w * wp.determinant(F)
         sg = mat83d()
         for a in range(8):
-            sg[a] = g * h.grads[e, q, a]  # spatial gradients ∇x N_a
-            bv[a] = bv[a] + (w * J) * sg[a]
-        wpj = w * p * J
+            sg[a] = st.g * h.grads[e, q, a]  # spatial gradients ∇x N_a
+            bv[a] = bv[a] + wJ * sg[a]
         for b in range(8):
             gb = h.grads[e, q, b]
             for j in range(3):
-                H = wp.outer(eye[j], gb)
-                dP = s * mr_stress_derivative(F, H, m)
-                for k in range(d.start[e], d.start[e + 1]):
-                    uk = d.u_scale * d.excitation[k]
-                    ff = fibre_force(F, d.direction[k], uk, d.sigma_max[k], m)
-                    dP += fibre_stress_derivative(F, H, d.direction[k], ff[0], ff[1])
+                dP = (s * w) * mr_stress_derivative(st, j, gb, m)
                 for a in range(8):
-                    col = w * (dP * h.grads[e, q, a])
+                    col = dP * h.grads[e, q, a]
                     for i in range(3):
-                        Ke[3 * a + i, 3 * b + j] += col[i] + wpj * (
+                        Ke[3 * a + i, 3 * b + j] += col[i] + (wJ * p) * (
                             sg[a, i] * sg[b, j] - sg[b, i] * sg[a, j]
                         )
+    for k in range(d.start[e], d.start[e + 1]):
+        uk = d.u_scale * d.excitation[k]
+        for q in range(8):
+            fp = fibre_point(gauss_F(x, h, e, q), d.direction[k], uk, d.sigma_max[k], m)
+            w = h.wdv[e, q]
+            for b in range(8):
+                gb = h.grads[e, q, b]
+                for j in range(3):
+                    dP = w * fibre_stress_derivative(fp, j, gb)
+                    for a in range(8):
+                        col = dP * h.grads[e, q, a]
+                        for i in range(3):
+                            Ke[3 * a + i, 3 * b + j] += col[i]
     kv = s * m.kappa / h.vol0[e]
     for a in range(8):
         for b in range(8):
             pos = h.base[e, a, b]
             if pos >= 0:
-                st = h.stride[e, a]
+                st_ = h.stride[e, a]
                 for i in range(3):
                     for j in range(3):
                         val = Ke[3 * a + i, 3 * b + j] + kv * bv[a, i] * bv[b, j]
-                        wp.atomic_add(k_out, pos + st * i + j, val)
+                        wp.atomic_add(k_out, pos + st_ * i + j, val)
 
 
 @wp.kernel(enable_backward=False)

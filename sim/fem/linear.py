@@ -15,7 +15,10 @@ object is garbage-collected.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import ctypes
+import os
 from functools import lru_cache
 
 import numpy as np
@@ -30,6 +33,27 @@ UNSYMMETRIC = 11
 def _library_handle() -> pypardiso.PyPardisoSolver:
     # locating and loading MKL takes ~1 s (pypardiso searches the file system); do it once
     return pypardiso.PyPardisoSolver()
+
+
+@contextlib.contextmanager
+def _mkl_threads(count: int):
+    """MKL's OpenMP thread count for calls from the current thread only (0: MKL's global
+    setting), restored afterwards."""
+    lib = _library_handle().libmkl
+    setter = lib.MKL_Set_Num_Threads_Local
+    setter.restype = ctypes.c_int
+    setter.argtypes = [ctypes.c_int]
+    previous = setter(count)
+    try:
+        yield
+    finally:
+        setter(previous)
+
+
+def factor_threads() -> int:
+    """Threads for numeric factorisation: ``$GLOSSPLAN_SOLVER_THREADS`` (0 or unset: MKL's
+    default)."""
+    return int(os.environ.get("GLOSSPLAN_SOLVER_THREADS", "0"))
 
 
 def _new_solver(mtype: int) -> pypardiso.PyPardisoSolver:
@@ -94,12 +118,14 @@ class SparseFactor:
         rhs = np.zeros((A.shape[0], 1))
         try:
             if not same:
-                s.set_phase(11)
-                s._call_pardiso(A, rhs)
+                with _mkl_threads(1):
+                    s.set_phase(11)
+                    s._call_pardiso(A, rhs)
                 self._pattern = (A.indptr.copy(), A.indices.copy())
                 self.analyses += 1
-            s.set_phase(22)
-            s._call_pardiso(A, rhs)
+            with _mkl_threads(factor_threads()):
+                s.set_phase(22)
+                s._call_pardiso(A, rhs)
         except pypardiso.pardiso_wrapper.PyPardisoError as exc:
             self._matrix = None
             raise SingularMatrixError(f"Pardiso could not factorise the matrix: {exc}") from exc
@@ -113,8 +139,9 @@ class SparseFactor:
             raise RuntimeError("no factorisation: call factorize() first")
         b = np.asarray(b, dtype=np.float64)
         s = self._solver
-        s.set_phase(33)
-        x = s._call_pardiso(self._matrix, np.asfortranarray(b.reshape(b.shape[0], -1)))
+        with _mkl_threads(1):  # triangular solves are memory-bound: threads only add waiting
+            s.set_phase(33)
+            x = s._call_pardiso(self._matrix, np.asfortranarray(b.reshape(b.shape[0], -1)))
         if not np.all(np.isfinite(x)):
             raise SingularMatrixError("the sparse solve produced non-finite values")
         return x.reshape(b.shape)

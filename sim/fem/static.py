@@ -113,7 +113,7 @@ class NewtonOptions:
     reuse_ratio: float = 0.1
 
 
-def line_search(residual, x, dx, r0, norm, steps, eta=0.25):
+def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     """Step length α along dx by an energy line search that needs only residuals: find a
     zero of s(α) = dx·R(x + α dx), the derivative of the potential energy along the line,
     to |s(α)| <= η |s(0)| by Illinois bracketing, starting at α = 1; α is halved towards
