@@ -1,3 +1,3 @@
 """Subcommands of the ``glossplan`` command line, one module each (see :mod:`app.cli`)."""
 
-COMMANDS: tuple[str, ...] = ("mesh", "serve", "simulate", "inverse")
+COMMANDS: tuple[str, ...] = ("mesh", "serve", "simulate", "evaluate", "inverse", "study")

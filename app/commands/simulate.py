@@ -54,6 +54,28 @@ def add_parser(sub) -> None:
         help="simulate this many seconds of implicit-Euler dynamics from rest instead of "
         "solving for static equilibrium",
     )
+    p.add_argument(
+        "--muscle",
+        action="append",
+        default=[],
+        metavar="NAME=VAL",
+        help="excite a muscle group (GGP: both sides) or bundle (GGP_L) with VAL in [0, 1]; "
+        "repeatable",
+    )
+    p.add_argument(
+        "--excitations",
+        default=None,
+        metavar="FILE.csv",
+        help="time-varying excitations for --dynamic: a 'time' column (s) and one column per "
+        "group or bundle, linearly interpolated",
+    )
+    p.add_argument(
+        "--trajectory",
+        default=None,
+        metavar="FILE",
+        help="with --excitations: write the tip trajectory to FILE (.csv or .json, mm)",
+    )
+    p.add_argument("--no-gravity", action="store_true", help="switch gravity off (muscle runs)")
     p.add_argument("--device", default=None, help="Warp device (cpu, cuda); default cpu")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(run=run)
@@ -81,8 +103,24 @@ class SimulationOutcome:
 
 def check_arguments(args) -> None:
     """Reject bad arguments before any work is done (raises ValueError)."""
-    if not args.gravity_only:
-        raise ValueError("say what drives the simulation: --gravity-only")
+    driven = bool(args.muscle) or args.excitations is not None
+    if not args.gravity_only and not driven:
+        raise ValueError(
+            "say what drives the simulation: --gravity-only, --muscle NAME=VAL or --excitations"
+        )
+    if args.gravity_only and (driven or args.no_gravity):
+        raise ValueError(
+            "--gravity-only cannot be combined with --muscle, --excitations or --no-gravity"
+        )
+    if args.muscle and args.excitations is not None:
+        raise ValueError("give either --muscle or --excitations, not both")
+    if args.excitations is not None and args.dynamic is None:
+        raise ValueError("--excitations needs --dynamic SECONDS")
+    if args.trajectory is not None and args.excitations is None:
+        raise ValueError("--trajectory needs --excitations")
+    if args.trajectory is not None and not args.trajectory.endswith((".csv", ".json")):
+        raise ValueError(f"--trajectory must end in .csv or .json, got {args.trajectory!r}")
+    parse_muscles(args.muscle)
     if args.model == "voxel" and not args.element_volume > 0:
         raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
     if args.bulk_modulus is not None and not (
@@ -100,6 +138,8 @@ def build_setup(args) -> SimulationSetup:
     from sim.fem.model import FEModel
 
     material = MooneyRivlin(bulk_modulus=args.bulk_modulus)
+    if args.muscle or args.excitations is not None:
+        return muscle_setup(args, material)
     if args.model == "reference":
         from sim.reference import load_reference
         from sim.tongue import reference_hexmesh
@@ -140,6 +180,8 @@ def simulate_setup(setup: SimulationSetup, args) -> SimulationOutcome:
             seconds=time.perf_counter() - start,
             steps=len(res.load_factors),
         )
+    if args.excitations is not None:
+        return simulate_excitation_file(setup, args, start)
     from sim.fem.dynamics import simulate
 
     x, iterations, steps = setup.model.mesh.nodes, 0, 0
@@ -173,6 +215,10 @@ def summarize(setup: SimulationSetup, outcome: SimulationOutcome, args) -> dict:
         "tip_displacement_mm": ((tip1 - tip0) * 1e3).tolist(),
         "max_displacement_mm": float(np.linalg.norm(x - rest, axis=1).max() * 1e3),
         "volume_change_percent": (volume1 / volume0 - 1.0) * 100.0,
+        "gravity": not args.no_gravity,
+        "excitations": dict(parse_muscles(args.muscle)),
+        "excitation_file": args.excitations,
+        "trajectory_file": args.trajectory,
         "converged": bool(outcome.converged),
         "newton_iterations": int(outcome.newton_iterations),
         "steps": int(outcome.steps),
@@ -189,7 +235,7 @@ def format_text(summary: dict) -> str:
         else f"{summary['simulated_seconds']:g} s of dynamics"
     )
     return (
-        f"Tongue under gravity, {mode}: {summary['label']}\n"
+        f"Tongue under {_drive(summary)}, {mode}: {summary['label']}\n"
         f"  elements:          {summary['element_count']:,} ({summary['node_count']:,} nodes)\n"
         f"  tip position:      ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm\n"
         f"  tip displacement:  ({d[0]:.3f}, {d[1]:.3f}, {d[2]:.3f}) mm "
@@ -202,16 +248,119 @@ def format_text(summary: dict) -> str:
     )
 
 
+def parse_muscles(items) -> list[tuple[str, float]]:
+    """``["GGP=0.5", ...]`` -> [("GGP", 0.5), ...]; names and ranges are checked against the
+    model by :func:`sim.muscles.model.excitation_vector`."""
+    out = []
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = None
+        if not sep or not name.strip() or v is None:
+            raise ValueError(f"--muscle expects NAME=VALUE (e.g. GGP=0.5), got {item!r}")
+        out.append((name.strip(), v))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--muscle names a muscle twice: {names}")
+    return out
+
+
+def _drive(summary: dict) -> str:
+    gravity = "gravity" if summary.get("gravity", True) else "no gravity"
+    if summary.get("excitation_file"):
+        return f"excitations from {summary['excitation_file']} ({gravity})"
+    exc = summary.get("excitations") or {}
+    if exc:
+        return ", ".join(f"{k} {v:.0%}" for k, v in exc.items()) + f" ({gravity})"
+    return gravity
+
+
+def _tongue(args):
+    from sim.muscles.model import tongue_model
+
+    return tongue_model(args.model, args.element_volume * MM3 if args.model == "voxel" else None)
+
+
+def muscle_setup(args, material) -> SimulationSetup:
+    """Static muscle run: the tongue model's FE model at the --muscle excitations, its string
+    muscles as extra forces (for --excitations, the loads are rebuilt per step)."""
+    from sim.fem.loads import Loads
+    from sim.muscles.model import excitation_vector, fe_model, string_terms
+
+    tm = _tongue(args)
+    u = excitation_vector(tm.bundle_names, dict(parse_muscles(args.muscle)))
+    if args.excitations is not None:
+        from sim.muscles.schedule import read_schedule
+
+        read_schedule(args.excitations).validate(tm.bundle_names)
+    model = fe_model(tm, u, not args.no_gravity, material)
+    label = (
+        "reference hex mesh (Buchaillard 2009), string muscles"
+        if tm.kind == "reference"
+        else f"voxel mesh, {args.element_volume:g} mm^3 elements, element muscles"
+    )
+    return SimulationSetup(
+        label=label, model=model, loads=Loads(forces=string_terms(tm, u)), tip=tm.tip_position
+    )
+
+
+def simulate_excitation_file(setup: SimulationSetup, args, start: float) -> SimulationOutcome:
+    """Dynamics under the --excitations schedule; writes the tip trajectory if asked."""
+    from sim.muscles.schedule import read_schedule, simulate_schedule
+
+    tm = _tongue(args)
+    schedule = read_schedule(args.excitations)
+    x, iterations, steps = setup.model.mesh.nodes, 0, 0
+    rows = [(0.0, *(tm.tip_position(x) * 1e3))]
+    for state in simulate_schedule(
+        tm,
+        schedule,
+        args.dynamic,
+        gravity=not args.no_gravity,
+        device=args.device,
+        material=setup.model.material,
+    ):
+        x, iterations, steps = state.x, iterations + state.iterations, steps + 1
+        rows.append((state.t, *(state.tip * 1e3)))
+    if args.trajectory is not None:
+        write_trajectory(args.trajectory, rows)
+    return SimulationOutcome(
+        x=x,
+        converged=True,
+        newton_iterations=iterations,
+        seconds=time.perf_counter() - start,
+        steps=steps,
+    )
+
+
+def write_trajectory(path: str, rows) -> None:
+    """Tip trajectory rows (t s, x, y, z mm) as CSV or JSON."""
+    import csv
+
+    keys = ("time_s", "tip_x_mm", "tip_y_mm", "tip_z_mm")
+    if path.endswith(".json"):
+        with open(path, "w") as fh:
+            json.dump([dict(zip(keys, map(float, r), strict=True)) for r in rows], fh, indent=1)
+        return
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        w.writerows(rows)
+
+
 def run(args) -> int:
     from app.cli import CliError
     from sim.fem.dynamics import DynamicSolveError
     from sim.fem.static import StaticSolveError
+    from sim.muscles.model import MuscleSolveError
 
     check_arguments(args)
     setup = build_setup(args)
     try:
         outcome = simulate_setup(setup, args)
-    except (StaticSolveError, DynamicSolveError) as exc:
+    except (StaticSolveError, DynamicSolveError, MuscleSolveError) as exc:
         raise CliError(str(exc)) from exc
     summary = summarize(setup, outcome, args)
     print(json.dumps(summary, indent=2) if args.json else format_text(summary))

@@ -131,7 +131,7 @@ def excitation_vector(
             raise ExcitationError(f"excitation of {name!r} must lie in [0, 1], got {value!r}")
         hit = [i for i, b in enumerate(bundle_names) if b == name or _group(b) == name]
         if not hit:
-            groups = ", ".join(g for g in known if g in GROUPS)
+            groups = ", ".join(g for g in GROUPS if g in known)
             raise ExcitationError(
                 f"unknown muscle {name!r}; use a group ({groups}) or a bundle "
                 f"({', '.join(bundle_names)})"
@@ -291,9 +291,11 @@ class MuscleResult:
         return tuple(self.static.residual_norms)
 
 
-def fe_model(model: TongueModel, excitation: np.ndarray, gravity: bool = True):
+def fe_model(model: TongueModel, excitation: np.ndarray, gravity: bool = True, material=None):
     """The :class:`sim.fem.model.FEModel` of ``model`` at bundle excitations (B,): fibre
-    entries with their bundle's excitation and stress, activation stiffening, gravity."""
+    entries with their bundle's excitation and stress, activation stiffening, gravity.
+    ``material``: a :class:`sim.fem.material.MooneyRivlin` (default: the paper's)."""
+    from sim.fem.material import MooneyRivlin
     from sim.fem.model import FEModel, FibreEntries
 
     u = np.asarray(excitation, dtype=float)
@@ -303,11 +305,19 @@ def fe_model(model: TongueModel, excitation: np.ndarray, gravity: bool = True):
         fibres = FibreEntries(f.element, f.direction, u[f.bundle], model.sigma_max[f.bundle])
     return FEModel.from_mesh(
         model.mesh,
+        material=material or MooneyRivlin(),
         stiffness_scale=model.stiffness_scale(u),
         fibres=fibres,
         gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0),
         discretization=model.discretization,
     )
+
+
+def string_terms(model: TongueModel, excitation: np.ndarray) -> tuple:
+    """The extra force terms (:class:`sim.fem.loads.ForceTerm`) of the string muscles at
+    bundle excitations (B,): one term, or none when no string bundle is excited."""
+    u = np.asarray(excitation, dtype=float)
+    return (model.strings.with_excitation(u),) if u[model.strings.strings.bundle].any() else ()
 
 
 def simulate_static(
@@ -328,7 +338,7 @@ def simulate_static(
 
     u = model.excitation_vector(excitations)
     fe = fe_model(model, u, gravity)
-    terms = (model.strings.with_excitation(u),) if u[model.strings.strings.bundle].any() else ()
+    terms = string_terms(model, u)
     try:
         res = solve_static(fe, Loads(forces=terms), x0=start, options=options, device=device)
     except StaticSolveError as exc:

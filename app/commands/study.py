@@ -1,0 +1,95 @@
+"""``glossplan study <name>``: the paper's evaluation studies, one subcommand each.
+
+Each study is a pair of functions registered in :data:`STUDIES`: ``add_arguments(parser)``
+and ``run(args) -> int``. To add a study, write the pair and add one entry.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def _add_element_size(p) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--element-volumes",
+        type=float,
+        nargs="+",
+        default=[16.0, 39.0, 141.0],
+        metavar="MM3",
+        help="element volumes in mm^3 (default: 16 39 141)",
+    )
+    p.add_argument(
+        "--groups",
+        metavar="NAMES",
+        help="comma-separated muscle groups (default: all 11)",
+    )
+    p.add_argument("--no-gravity", action="store_true", help="switch gravity off")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_element_size(args) -> int:
+    from sim.reference import GROUPS
+    from sim.studies.element_size import element_size_study, write_csv, write_png
+
+    volumes = [float(v) for v in args.element_volumes]
+    if not volumes or any(not v > 0 for v in volumes):
+        raise ValueError(f"--element-volumes must be positive, got {args.element_volumes}")
+    groups = GROUPS
+    if args.groups is not None:
+        groups = tuple(s.strip() for s in args.groups.split(",") if s.strip())
+        unknown = [g for g in groups if g not in GROUPS]
+        if unknown or not groups:
+            raise ValueError(
+                f"--groups: unknown group(s) {unknown or args.groups!r}; use {', '.join(GROUPS)}"
+            )
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    log = None if args.json else (lambda msg: print(f"  solving {msg}", flush=True))
+    study = element_size_study(
+        groups=groups, element_volumes_mm3=volumes, gravity=not args.no_gravity, progress=log
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(study, out / "element_size.csv")
+    write_png(study, out / "element_size.png")
+    summary = study.to_json()
+    (out / "element_size.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"Element-size study ({', '.join(f'{v:g}' for v in volumes)} mm^3) -> {out}")
+    print(f"  {'group':6s} {'exc':>5s} " + " ".join(f"{f'dx/dz {v:g}':>16s}" for v in volumes))
+    for g in groups:
+        if g in study.failed:
+            print(f"  {g:6s} no equilibrium at any excitation level")
+            continue
+        rows = [study.row(g, v) for v in volumes]
+        cells = " ".join(
+            f"{r.tip_displacement[0] * 1e3:7.2f}/{r.tip_displacement[2] * 1e3:<7.2f}" for r in rows
+        )
+        print(f"  {g:6s} {rows[0].excitation:5.0%} {cells}")
+    for key in ("max_difference_16_39_mm", "max_difference_16_141_mm"):
+        if key in summary:
+            print(f"  {key.replace('_', ' ')}: {summary[key]:.2f}")
+    return 0
+
+
+STUDIES = {
+    "element-size": (
+        "tip displacement of each muscle group at 16, 39 and 141 mm^3 (paper Figure 8)",
+        _add_element_size,
+        _run_element_size,
+    ),
+}
+"""name -> (help, add_arguments, run)."""
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("study", help="run one of the paper's evaluation studies")
+    studies = p.add_subparsers(dest="study", required=True, metavar="STUDY")
+    for name, (help_text, add_arguments, run_study) in STUDIES.items():
+        sp = studies.add_parser(name, help=help_text)
+        add_arguments(sp)
+        sp.set_defaults(run=run_study)
