@@ -8,7 +8,15 @@ import importlib
 
 from app.steps.spec import StepSpec
 
-STEP_MODULES: tuple[str, ...] = ("preop", "delineation", "resection_volume", "resection")
+STEP_MODULES: tuple[str, ...] = (
+    "preop",
+    "delineation",
+    "resection_volume",
+    "resection",
+    "suture",
+    "postop",
+    "maneuvers",
+)
 
 
 def registry() -> tuple[StepSpec, ...]:

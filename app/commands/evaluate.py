@@ -1,0 +1,82 @@
+"""``glossplan evaluate CASE --out DIR``: run a patient case file end to end (surgery, suture,
+post-op model, maneuvers on every fibrosis variant) and write report.html, results.json,
+results.csv and the meshes (STL, mm) into DIR (:mod:`app.evaluate`)."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="run a case file end to end and write the patient report (HTML, JSON, CSV, STL)",
+    )
+    p.add_argument("case", metavar="CASE", help="case file (JSON, see cases/README.md)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the report files")
+    p.add_argument(
+        "--element-volume",
+        type=float,
+        metavar="MM3",
+        help="override the FE element volume of the pre-op, resection and post-op meshes in "
+        "mm^3 (e.g. 141 for a quick coarse run; default: the case's)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress in the terminal")
+    p.set_defaults(run=run)
+
+
+class TerminalProgress:
+    """Progress on stderr: one rewritten line on a terminal, else a line per message change
+    at most every ``interval`` seconds."""
+
+    def __init__(self, stream=None, interval: float = 2.0):
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.interval = interval
+        self.start = time.perf_counter()
+        self._last = -1e9
+        self._last_message = None
+
+    def __call__(self, fraction: float, message: str = "", frame=None) -> None:
+        now = time.perf_counter()
+        line = f"[{100 * fraction:5.1f}% {now - self.start:6.1f} s] {message}"
+        if self.tty:
+            self.stream.write("\r" + line[:110].ljust(110))
+            self.stream.flush()
+            return
+        head = message.split(":")[0]
+        if head != self._last_message or now - self._last >= self.interval:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            self._last, self._last_message = now, head
+
+    def finish(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def run(args) -> int:
+    from app.evaluate import evaluate_case, load_case, write_outputs
+
+    if args.element_volume is not None and not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    case = load_case(args.case)
+    progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
+    evaluation = evaluate_case(case, args.element_volume, progress)
+    if not args.quiet:
+        progress.finish()
+    paths = write_outputs(evaluation, args.out)
+    stages = evaluation.stages
+    print(f"glossplan evaluate: {evaluation.name or args.case} -> {args.out}")
+    print("  time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+    man = evaluation.values["maneuvers"]
+    distances = man.distances_mm()
+    width = max(len(v) for v in man.variants)
+    print("  travelled distance (mm):")
+    print("    " + " " * 11 + "".join(f"{v:>{width + 1}}" for v in man.variants))
+    for m, row in distances.items():
+        print(f"    {m:<11}" + "".join(f"{row[v]:>{width + 1}.1f}" for v in man.variants))
+    print(f"  report: {paths['report.html']}")
+    return 0

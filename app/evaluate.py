@@ -1,0 +1,354 @@
+"""The paper's evaluation of a patient case as one function (``glossplan evaluate`` and the
+session's ``maneuvers`` step share it, so both give the same report).
+
+- :func:`compute_maneuvers`: the ``maneuvers`` step's computation (inverse simulation on the
+  pre-op model, forward simulations on every post-op variant).
+- :func:`evaluate_case`: every step of a case file, in order, with the step registry's own
+  computations, timed per stage; progress through a callback ``progress(fraction, message)``.
+- :func:`results_of`: the ``results.json`` dictionary (millimetres and cm^3, labelled) of the
+  step values; :func:`write_outputs`: report.html, results.json, results.csv and the meshes
+  (STL, mm) into a folder; :func:`session_report`: results and HTML of a session's plan.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MM = 1e-3
+MM3 = 1e-9
+CM3 = 1e-6
+
+STAGE_WEIGHTS = {
+    "preop": 1.0,
+    "delineation": 0.2,
+    "resection_volume": 0.2,
+    "resection": 2.0,
+    "suture": 4.0,
+    "postop": 1.0,
+    "maneuvers": 30.0,
+}
+"""Rough share of each step in the whole run (for the progress fraction)."""
+
+Progress = Callable[..., None]
+
+
+def _quiet(fraction: float, message: str = "", frame: Any = None) -> None:
+    return None
+
+
+def maneuvers_of(inputs: Mapping) -> tuple[list, list]:
+    """The :class:`sim.maneuvers.Maneuver` list and the :class:`FibrosisVariant` list
+    (``postop`` without fibrosis first) of the ``maneuvers`` step's inputs (mm)."""
+    from sim.maneuvers import FibrosisVariant, Maneuver
+
+    maneuvers = [
+        Maneuver(m["name"], tuple(np.asarray(m["tip_displacement_mm"], float) * MM))
+        for m in inputs["maneuvers"]
+    ]
+    variants = [FibrosisVariant(0.0, 1.0)] + [
+        FibrosisVariant(v["extent_mm"] * MM, float(v["factor"]))
+        for v in inputs["fibrosis_variants"]
+    ]
+    return maneuvers, variants
+
+
+def compute_maneuvers(inputs: Mapping, previous: Mapping[str, Any], progress: Progress):
+    """The ``maneuvers`` step: a :class:`sim.maneuvers.ManeuverResult` for the plan's pre-op
+    model (``previous["preop"]``) and post-op model (``previous["postop"]``)."""
+    from sim.inverse import InverseOptions
+    from sim.maneuvers import run_maneuvers
+    from sim.muscles.model import builtin_field, builtin_sigma_max, voxel_model_from
+
+    maneuvers, variants = maneuvers_of(inputs)
+    progress(0.0, "pre-op muscle model")
+    preop = voxel_model_from(previous["preop"].voxel, builtin_field(), builtin_sigma_max())
+    options = InverseOptions(tolerance=inputs["inverse_tolerance_mm"] * MM)
+    return run_maneuvers(preop, previous["postop"], maneuvers, variants, progress, options)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A whole case run: ``name``, ``steps`` ((step name, normalised inputs), ...), ``values``
+    (step name -> value), ``stages`` (stage -> seconds)."""
+
+    name: str
+    steps: tuple[tuple[str, dict], ...]
+    values: dict[str, Any]
+    stages: dict[str, float]
+
+
+def with_element_volume(case: Mapping, element_volume_mm3: float) -> dict:
+    """A copy of ``case`` whose pre-op, resection and post-op FE meshes use
+    ``element_volume_mm3``."""
+    if not (isinstance(element_volume_mm3, int | float) and element_volume_mm3 > 0):
+        raise ValueError(f"element volume must be positive, got {element_volume_mm3!r} mm^3")
+    out = copy.deepcopy(dict(case))
+    for step in out.get("steps", []):
+        if isinstance(step, dict) and step.get("step") in ("preop", "resection", "postop"):
+            step.setdefault("inputs", {})["element_volume_mm3"] = float(element_volume_mm3)
+    return out
+
+
+def load_case(path: str | Path) -> dict:
+    """A case file as a dict; ``ValueError`` naming the problem if it is not JSON."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no case file {str(path)!r}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"case file {str(path)!r} is not valid JSON: {exc}") from None
+
+
+def evaluate_case(
+    case: Mapping,
+    element_volume_mm3: float | None = None,
+    progress: Progress = _quiet,
+) -> Evaluation:
+    """Run every step of ``case`` (a case-file dict reaching the ``maneuvers`` step) with the
+    step registry's computations; ``element_volume_mm3`` overrides the FE element volume.
+    Raises ``ValueError`` naming the problem for a bad case."""
+    from app.session import SessionError, load_case_schema, validate_case
+    from app.steps import registry
+
+    if element_volume_mm3 is not None:
+        case = with_element_volume(case, element_volume_mm3)
+    try:
+        planned = validate_case(case, registry(), load_case_schema())
+    except SessionError as exc:
+        raise ValueError(exc.message) from None
+    names = [spec.name for spec, _ in planned]
+    if "maneuvers" not in names:
+        raise ValueError(
+            f"the case stops after step '{names[-1] if names else None}'; an evaluation needs "
+            "every step up to 'maneuvers' (see cases/README.md)"
+        )
+    weights = [STAGE_WEIGHTS.get(n, 1.0) for n in names]
+    total = sum(weights)
+    values: dict[str, Any] = {}
+    stages: dict[str, float] = {}
+    done = 0.0
+    for (spec, inputs), w in zip(planned, weights, strict=True):
+        lo, hi = done / total, (done + w) / total
+
+        def part(fraction, message="", frame=None, lo=lo, hi=hi, name=spec.name):
+            progress(lo + (hi - lo) * float(fraction), f"{name}: {message}" if message else name)
+
+        start = time.perf_counter()
+        values[spec.name] = spec.compute(inputs, dict(values), part)
+        stages[spec.name] = time.perf_counter() - start
+        done += w
+    man = values["maneuvers"]
+    stages["maneuvers_inverse"] = float(man.seconds["inverse"])
+    stages["maneuvers_forward"] = float(man.seconds["forward"])
+    progress(1.0, "done")
+    return Evaluation(
+        name=str(case.get("name", "")),
+        steps=tuple((spec.name, inputs) for spec, inputs in planned),
+        values=values,
+        stages=stages,
+    )
+
+
+def _cm3(v: float) -> float:
+    return float(v / CM3)
+
+
+def results_of(
+    name: str, steps: tuple[tuple[str, dict], ...], values: Mapping[str, Any], stages: Mapping
+) -> dict:
+    """The ``results.json`` dictionary of a plan's step values (see the module docstring)."""
+    from app import __version__
+    from app.steps.postop import postop_surface
+    from app.steps.suture import sutured_surface
+    from sim.maneuvers import FibrosisVariant, with_fibrosis
+
+    preop, resection = values["preop"], values["resection"]
+    sutured, postop, man = values["suture"], values["postop"], values["maneuvers"]
+    inputs = dict(steps)
+    post_surface = postop_surface(postop)
+    sutured_mesh = sutured_surface(sutured)
+    fibrosis = {}
+    for v in inputs["maneuvers"]["fibrosis_variants"]:
+        variant = FibrosisVariant(v["extent_mm"] * MM, float(v["factor"]))
+        model = with_fibrosis(postop, variant)
+        fibrosis[variant.name] = {
+            "extent_mm": float(v["extent_mm"]),
+            "factor": float(v["factor"]),
+            "element_count": int(model.fibrosis_count),
+            "volume_cm3": _cm3(model.fibrosis_count * postop.voxel.element_volume),
+        }
+    man_json = man.to_json()
+    return {
+        "case": name,
+        "software_version": __version__,
+        "element_volume_mm3": float(preop.voxel.element_volume / MM3),
+        "plan": [{"step": s, "inputs": i} for s, i in steps],
+        "stages": {k: float(v) for k, v in stages.items()},
+        "resection": {
+            "original_volume_cm3": _cm3(resection.original_volume),
+            "removed_volume_cm3": _cm3(resection.removed_volume),
+            "remaining_volume_cm3": _cm3(resection.surface.volume),
+            "surface_watertight": bool(resection.surface.is_watertight),
+        },
+        "suture": {
+            "max_gap_mm": float(sutured.max_gap_m / MM),
+            "self_intersections": int(sutured.self_intersections),
+            "watertight": bool(sutured_mesh.is_watertight),
+            "knot_count": int(sutured.knot_count),
+            "volume_cm3": _cm3(sutured.volume),
+        },
+        "postop": {
+            "preop_volume_cm3": _cm3(preop.surface.volume),
+            "expected_volume_cm3": _cm3(preop.surface.volume - resection.removed_volume),
+            "volume_cm3": _cm3(post_surface.volume),
+            "watertight": bool(post_surface.is_watertight),
+            "element_count": int(postop.voxel.mesh.element_count),
+            "fe_volume_cm3": _cm3(postop.voxel.volume),
+        },
+        "fibrosis": fibrosis,
+        "maneuvers": man_json["maneuvers"],
+        "asymmetry": man_json["asymmetry"],
+        "variants": man_json["variants"],
+        "inverse": man_json["patterns"],
+        "travel": man_json["travel"],
+    }
+
+
+def _mm_views(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
+    """The report's shape pictures: title -> (vertices mm, faces, grey face mask)."""
+    from app.steps.postop import fibrosis_faces
+    from sim.maneuvers import FibrosisVariant, with_fibrosis
+
+    preop, selection = values["preop"], values["delineation"]
+    resection, postop = values["resection"], values["postop"]
+    grey = np.zeros(len(preop.surface.faces), dtype=bool)
+    grey[np.asarray(selection.faces)] = True
+    views = {
+        "pre-op (grey: delineated area)": (
+            np.asarray(preop.surface.vertices) / MM,
+            np.asarray(preop.surface.faces),
+            grey,
+        )
+    }
+    wound = np.zeros(len(resection.surface.faces), dtype=bool)
+    wound[np.asarray(resection.wound_faces, dtype=np.int64)] = True
+    views["after resection (grey: wound)"] = (
+        np.asarray(resection.surface.vertices) / MM,
+        np.asarray(resection.surface.faces),
+        wound,
+    )
+    vm = postop.voxel
+    largest = {}
+    for v in fibrosis_variants:
+        largest[float(v["extent_mm"])] = max(largest.get(float(v["extent_mm"]), 1.0), v["factor"])
+    for extent_mm in sorted(largest) or [postop.fibrosis_extent / MM]:
+        model = with_fibrosis(
+            postop, FibrosisVariant(extent_mm * MM, float(largest.get(extent_mm, 1.0)))
+        )
+        views[f"post-op (grey: fibrosis {extent_mm:g} mm)"] = (
+            np.asarray(vm.surface_vertices) / MM,
+            np.asarray(vm.surface_faces),
+            fibrosis_faces(model),
+        )
+    return views
+
+
+def meshes_of(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
+    """File name -> ``trimesh.Trimesh`` (m) of the surfaces written with the report."""
+    from app.steps.postop import fibrosis_surface, postop_surface
+    from app.steps.suture import sutured_surface
+    from sim.maneuvers import FibrosisVariant, with_fibrosis
+
+    postop = values["postop"]
+    out = {
+        "preop_surface.stl": values["preop"].surface,
+        "resection_volume.stl": values["resection_volume"].mesh(),
+        "resected_surface.stl": values["resection"].surface,
+        "removed.stl": values["resection"].removed,
+        "sutured_surface.stl": sutured_surface(values["suture"]),
+        "postop_surface.stl": postop_surface(postop),
+    }
+    for extent_mm in sorted({float(v["extent_mm"]) for v in fibrosis_variants}):
+        model = with_fibrosis(postop, FibrosisVariant(extent_mm * MM, 2.0))
+        out[f"fibrosis_{extent_mm:g}mm.stl"] = fibrosis_surface(model)
+    return out
+
+
+def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
+    """The self-contained report page (:func:`app.report.render_html`) with the shape pictures
+    and the Figure-10 chart."""
+    from app.report import render_html, shapes_png, travel_chart_png
+
+    variants = dict((s["step"], s["inputs"]) for s in results["plan"])["maneuvers"][
+        "fibrosis_variants"
+    ]
+    images = {
+        "Pre- and post-operative shapes; grey: delineated area, wound, fibrosis": shapes_png(
+            _mm_views(values, variants)
+        ),
+        "Tongue-tip travelled distance per maneuver and model variant (paper Figure 10)": (
+            travel_chart_png(results["maneuvers"])
+        ),
+    }
+    return render_html(results, images)
+
+
+def write_outputs(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]:
+    """Write report.html, results.json, results.csv and ``meshes/*.stl`` (mm) into
+    ``out_dir`` (created if needed); returns name -> path. The time to write them is the
+    ``report`` stage of results.json."""
+    from app.report import results_csv
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    stages = dict(evaluation.stages)
+    results = results_of(evaluation.name, evaluation.steps, evaluation.values, stages)
+    page = report_html(results, evaluation.values)
+    variants = dict(evaluation.steps)["maneuvers"]["fibrosis_variants"]
+    paths = {}
+    mesh_dir = out / "meshes"
+    mesh_dir.mkdir(exist_ok=True)
+    for name, mesh in meshes_of(evaluation.values, variants).items():
+        scaled = mesh.copy()
+        scaled.apply_scale(1.0 / MM)
+        path = mesh_dir / name
+        scaled.export(path, file_type="stl")
+        paths[name] = path
+    results["stages"]["report"] = time.perf_counter() - start
+    paths["results.csv"] = out / "results.csv"
+    paths["results.csv"].write_text(results_csv(results), encoding="utf-8")
+    paths["results.json"] = out / "results.json"
+    paths["results.json"].write_text(json.dumps(results, indent=2), encoding="utf-8")
+    paths["report.html"] = out / "report.html"
+    paths["report.html"].write_text(page, encoding="utf-8")
+    return paths
+
+
+def session_report(session) -> tuple[dict, str]:
+    """``(results, report HTML)`` of a session whose plan reached the ``maneuvers`` step: the
+    same report as ``glossplan evaluate``. Stages: what the values record (suture, inverse
+    and forward simulations), since step times are not stored."""
+    plan = session.plan()
+    names = [s["step"] for s in plan["steps"]]
+    if "maneuvers" not in names:
+        raise ValueError("run the 'maneuvers' step first: the report needs its results")
+    values = session.values("maneuvers")
+    man = values["maneuvers"]
+    stages = {
+        "suture": float(values["suture"].seconds),
+        "maneuvers_inverse": float(man.seconds["inverse"]),
+        "maneuvers_forward": float(man.seconds["forward"]),
+    }
+    steps = tuple((s["step"], s["inputs"]) for s in plan["steps"])
+    results = results_of(f"session {session.id}", steps, values, stages)
+    return results, report_html(results, values)

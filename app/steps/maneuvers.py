@@ -1,0 +1,110 @@
+"""Plan step ``maneuvers``: predicted mobility (paper, "Patient case", Figure 10). Inverse
+simulation on the pre-op model finds each maneuver's excitations (tongue-tip targets given as
+displacements from the rest tip); the same excitations drive the pre-op model, the post-op
+model without fibrosis and the post-op model with each fibrosis variant
+(:func:`sim.maneuvers.run_maneuvers`). Runs as a job (heavy); the full report comes from
+:func:`app.evaluate.session_report`."""
+
+from __future__ import annotations
+
+from app.steps.spec import StepSpec
+
+MM = 1e-3
+
+PAPER_MANEUVERS = (
+    {"name": "forward", "tip_displacement_mm": [-8.0, 0.0, 0.0]},
+    {"name": "up", "tip_displacement_mm": [0.0, 0.0, 8.0]},
+    {"name": "down", "tip_displacement_mm": [0.0, 0.0, -8.0]},
+    {"name": "left", "tip_displacement_mm": [0.0, -8.0, 0.0]},
+    {"name": "right", "tip_displacement_mm": [0.0, 8.0, 0.0]},
+    {"name": "retraction", "tip_displacement_mm": [8.0, 0.0, 0.0]},
+)
+"""The paper's six movements, 8 mm each way from the rest tip (+x posterior, y > 0 right)."""
+
+PAPER_VARIANTS = tuple(
+    {"extent_mm": e, "factor": f} for e in (7.0, 14.0) for f in (6.0, 12.0, 24.0)
+)
+"""Fibrosis of 7 and 14 mm, stiffness x 6, 12 and 24 (paper, Figure 10)."""
+
+_VECTOR_MM = {
+    "type": "array",
+    "minItems": 3,
+    "maxItems": 3,
+    "items": {"type": "number", "minimum": -50.0, "maximum": 50.0},
+}
+
+INPUT_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "maneuvers": {
+            "type": "array",
+            "minItems": 1,
+            "maxItems": 12,
+            "default": [dict(m) for m in PAPER_MANEUVERS],
+            "description": "named tongue-tip targets: displacement of the tip from its rest "
+            "position (pre-op model under gravity), mm, model frame (+x posterior, +z up, "
+            "y > 0 the patient's right); 'left' and 'right' give the asymmetry",
+            "items": {
+                "type": "object",
+                "required": ["name", "tip_displacement_mm"],
+                "properties": {
+                    "name": {"type": "string", "pattern": "^[a-z][a-z0-9_]{0,31}$"},
+                    "tip_displacement_mm": _VECTOR_MM,
+                },
+                "additionalProperties": False,
+            },
+        },
+        "fibrosis_variants": {
+            "type": "array",
+            "maxItems": 12,
+            "default": [dict(v) for v in PAPER_VARIANTS],
+            "description": "post-op variants with fibrosis (the variant without fibrosis, "
+            "'postop', is always run): extent around the sutured wound, mm, and stiffness "
+            "factor",
+            "items": {
+                "type": "object",
+                "required": ["extent_mm", "factor"],
+                "properties": {
+                    "extent_mm": {"type": "number", "exclusiveMinimum": 0.0, "maximum": 50.0},
+                    "factor": {"type": "number", "exclusiveMinimum": 1.0, "maximum": 100.0},
+                },
+                "additionalProperties": False,
+            },
+        },
+        "inverse_tolerance_mm": {
+            "type": "number",
+            "minimum": 0.01,
+            "maximum": 5.0,
+            "default": 0.1,
+            "description": "a target counts as reached when the tip is this close, mm",
+        },
+    },
+    "additionalProperties": False,
+}
+
+
+def compute(inputs: dict, previous: dict, progress):
+    from app.evaluate import compute_maneuvers
+
+    return compute_maneuvers(inputs, previous, progress)
+
+
+def summarize(result) -> dict:
+    return {
+        "travelled_distance_mm": result.distances_mm(),
+        "asymmetry": result.to_json()["asymmetry"],
+        "inverse": {
+            p.maneuver: {"residual_mm": float(p.residual / MM), "status": p.status}
+            for p in result.patterns
+        },
+    }
+
+
+STEP = StepSpec(
+    name="maneuvers",
+    title="Maneuvers",
+    heavy=True,
+    input_schema=INPUT_SCHEMA,
+    compute=compute,
+    summarize=summarize,
+)

@@ -1,0 +1,155 @@
+"""Plan step ``suture``: close the wound of the resection (:func:`sim.suture.stream.suture`):
+point forces pull the walls to the virtual plane, virtual knots tie the edges, the tissue
+settles under gravity and the remaining hole is closed. Runs as a job (heavy) and streams one
+frame per simulation step: the embedded surface's vertices (mm), so a browser can watch."""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import trimesh
+
+from app.steps.spec import Artifact, StepSpec
+
+MM = 1e-3
+MM3 = 1e-9
+
+INPUT_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "force_n": {
+            "type": "number",
+            "exclusiveMinimum": 0.0,
+            "maximum": 1.0,
+            "default": 0.02,
+            "description": "magnitude of each point force pulling the walls together, N",
+        },
+        "decay_length_mm": {
+            "type": "number",
+            "minimum": 0.05,
+            "maximum": 20.0,
+            "default": 1.0,
+            "description": "the point forces fall off exponentially within this distance of "
+            "their targets, mm",
+        },
+        "pull_steps": {
+            "type": "integer",
+            "minimum": 1,
+            "maximum": 500,
+            "default": 30,
+            "description": "most simulation steps of stage 1 (pulling), 10 ms each",
+        },
+        "target_tolerance_mm": {
+            "type": "number",
+            "minimum": 0.01,
+            "maximum": 5.0,
+            "default": 0.2,
+            "description": "stage 1 ends when every point is this close to its target, mm",
+        },
+        "settle_seconds": {
+            "type": "number",
+            "minimum": 0.0,
+            "maximum": 10.0,
+            "default": 1.0,
+            "description": "simulated seconds of stage 2 (knots tied, gravity alone)",
+        },
+    },
+    "additionalProperties": False,
+}
+
+FRAME_DECIMALS = 3
+"""Frame vertices are sent in mm rounded to this many decimals (1 um)."""
+
+
+def params_of(inputs: dict):
+    """The :class:`sim.suture.stream.SutureParams` (SI) of recorded inputs."""
+    from sim.suture.stream import SutureParams
+
+    return SutureParams(
+        force_magnitude=float(inputs["force_n"]),
+        decay_length=inputs["decay_length_mm"] * MM,
+        pull_steps=int(inputs["pull_steps"]),
+        target_tolerance=inputs["target_tolerance_mm"] * MM,
+        settle_seconds=float(inputs["settle_seconds"]),
+    )
+
+
+def frame_event(frame, faces: np.ndarray | None) -> dict:
+    """A :class:`sim.suture.stream.SutureFrame` as a JSON-able frame (mm); the surface's
+    ``faces`` are included when given (the first frame)."""
+    out = {
+        "stage": frame.stage,
+        "step": int(frame.step),
+        "time_s": float(frame.time),
+        "progress": float(frame.progress),
+        "max_target_distance_mm": float(frame.max_target_distance / MM),
+        "surface_vertices_mm": np.round(frame.surface_vertices / MM, FRAME_DECIMALS).tolist(),
+        "force_points_mm": np.round(frame.force_points / MM, FRAME_DECIMALS).tolist(),
+        "targets_mm": np.round(frame.targets / MM, FRAME_DECIMALS).tolist(),
+        "knots_mm": np.round(frame.knots / MM, FRAME_DECIMALS).tolist(),
+    }
+    if faces is not None:
+        out["surface_faces"] = np.asarray(faces).tolist()
+    return out
+
+
+def compute(inputs: dict, previous: dict, progress):
+    from sim.suture.stream import SutureResult, suture
+
+    resection = previous["resection"]
+    faces = np.asarray(resection.voxel_mesh.surface_faces)
+    progress(0.0, "building the suture model")
+    result = None
+    first = True
+    with contextlib.closing(suture(resection, params_of(inputs))) as frames:
+        for item in frames:
+            if isinstance(item, SutureResult):
+                result = item
+                break
+            message = f"{'pulling' if item.stage == 'pull' else 'settling'}, step {item.step + 1}"
+            progress(0.95 * item.progress, message, frame_event(item, faces if first else None))
+            first = False
+    if result is None:
+        raise RuntimeError("the suture stopped without a result")
+    progress(1.0, "wound closed")
+    return result
+
+
+def sutured_surface(result) -> trimesh.Trimesh:
+    """The closed sutured surface, m."""
+    return trimesh.Trimesh(result.vertices, result.faces, process=False)
+
+
+def summarize(result) -> dict:
+    surface = sutured_surface(result)
+    return {
+        "max_gap_mm": float(result.max_gap_m / MM),
+        "self_intersections": int(result.self_intersections),
+        "watertight": bool(surface.is_watertight),
+        "volume_mm3": float(result.volume / MM3),
+        "wound_volume_mm3": float(result.wound_volume / MM3),
+        "knot_count": int(result.knot_count),
+        "pull_steps": int(result.pull_steps),
+        "settle_steps": int(result.settle_steps),
+        "max_target_distance_mm": float(result.max_target_distance / MM),
+        "surface_triangle_count": int(len(result.faces)),
+    }
+
+
+STEP = StepSpec(
+    name="suture",
+    title="Suture",
+    heavy=True,
+    input_schema=INPUT_SCHEMA,
+    compute=compute,
+    summarize=summarize,
+    artifacts=(
+        Artifact(
+            "surface",
+            "surface",
+            "the sutured, closed tongue surface",
+            lambda r, p: sutured_surface(r),
+        ),
+    ),
+)

@@ -1,0 +1,369 @@
+"""Tongue maneuvers before and after surgery (paper, "Patient case" and Figure 10).
+
+A :class:`Maneuver` is a named tongue-tip target, given as a displacement of the tip from its
+rest position (the pre-op model's quasi-static equilibrium under gravity, no muscle active).
+The pipeline:
+
+1. :func:`activation_patterns`: inverse simulation on the pre-op model (every bundle
+   controlled, :func:`sim.inverse.tongue.tongue_inverse`) finds each maneuver's excitations.
+2. :func:`tip_travel`: the same excitations drive a forward (quasi-static) simulation of any
+   model variant: the pre-op model, the post-op model without fibrosis, and the post-op model
+   with fibrosis of a given extent and stiffness factor (:func:`with_fibrosis`).
+3. The travelled distance of a variant in a maneuver is the distance between its tip at
+   equilibrium under the maneuver's excitations and its own rest tip (gravity only, same
+   fibrosis), m. :func:`asymmetry` compares the left and right maneuvers.
+
+Variants are named ``preop``, ``postop`` (no fibrosis) and ``<extent mm>mm_x<factor>``,
+e.g. ``7mm_x6`` (:attr:`FibrosisVariant.name`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from sim.muscles.model import TongueModel
+from sim.postop import PostopModel
+
+MM = 1e-3
+
+PREOP = "preop"
+POSTOP = "postop"
+
+
+class ManeuverError(ValueError):
+    """Bad maneuver or fibrosis-variant definitions."""
+
+
+@dataclass(frozen=True)
+class Maneuver:
+    """``name`` (e.g. ``"left"``) and ``tip_displacement`` (3,) m: the target of the tip
+    relative to its rest position, in the model frame (+x posterior, +z up, y > 0 right)."""
+
+    name: str
+    tip_displacement: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.tip_displacement, dtype=float)
+        if not self.name or not isinstance(self.name, str):
+            raise ManeuverError(f"a maneuver needs a name, got {self.name!r}")
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            raise ManeuverError(
+                f"maneuver {self.name!r}: tip displacement must be 3 finite numbers"
+            )
+        if not np.linalg.norm(d) > 0:
+            raise ManeuverError(f"maneuver {self.name!r}: tip displacement must not be zero")
+        object.__setattr__(self, "tip_displacement", tuple(float(v) for v in d))
+
+    @property
+    def displacement(self) -> np.ndarray:
+        return np.asarray(self.tip_displacement)
+
+
+@dataclass(frozen=True)
+class FibrosisVariant:
+    """Fibrosis of ``extent`` m around the sutured wound, stiffness x ``factor``; extent 0 is
+    the post-op model without fibrosis."""
+
+    extent: float
+    factor: float
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.extent) and self.extent >= 0):
+            raise ManeuverError(f"fibrosis extent must be >= 0 mm, got {self.extent / MM!r} mm")
+        if not (np.isfinite(self.factor) and self.factor >= 1):
+            raise ManeuverError(f"fibrosis stiffness factor must be >= 1, got {self.factor!r}")
+
+    @property
+    def name(self) -> str:
+        if self.extent == 0 or self.factor == 1:
+            return POSTOP
+        return f"{self.extent / MM:g}mm_x{self.factor:g}"
+
+
+@dataclass(frozen=True)
+class ActivationPattern:
+    """A maneuver's excitations from inverse simulation on the pre-op model.
+
+    ``excitations``: bundle -> value in [0, 1]; ``rest_tip``/``target``/``tip`` (3,) m: the
+    pre-op rest tip, the target and the tip reached; ``residual`` m; ``status`` of the inverse
+    solve (``"reached"``, ``"unreachable"``, ``"iteration limit"``); ``iterations``, ``seconds``.
+    """
+
+    maneuver: str
+    excitations: dict[str, float]
+    rest_tip: np.ndarray
+    target: np.ndarray
+    tip: np.ndarray
+    residual: float
+    status: str
+    iterations: int
+    seconds: float
+
+    def to_json(self) -> dict:
+        return {
+            "excitations": {k: float(v) for k, v in self.excitations.items()},
+            "rest_tip_mm": (self.rest_tip / MM).tolist(),
+            "target_mm": (self.target / MM).tolist(),
+            "tip_mm": (self.tip / MM).tolist(),
+            "residual_mm": float(self.residual / MM),
+            "status": self.status,
+            "iterations": int(self.iterations),
+            "seconds": float(self.seconds),
+        }
+
+
+@dataclass(frozen=True)
+class TipTravel:
+    """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m, ``distance`` m between
+    them, Newton ``iterations`` of the forward solve."""
+
+    maneuver: str
+    variant: str
+    rest_tip: np.ndarray
+    tip: np.ndarray
+    distance: float
+    iterations: int
+
+    def to_json(self) -> dict:
+        return {
+            "rest_tip_mm": (self.rest_tip / MM).tolist(),
+            "tip_mm": (self.tip / MM).tolist(),
+            "travelled_distance_mm": float(self.distance / MM),
+            "iterations": int(self.iterations),
+        }
+
+
+@dataclass(frozen=True)
+class ManeuverResult:
+    """All maneuvers on all variants: ``patterns`` (one per maneuver, in order),
+    ``travel`` (every maneuver x variant), ``variants`` (names in order, ``preop`` first),
+    ``seconds``: ``{"inverse": s, "forward": s}``."""
+
+    patterns: tuple[ActivationPattern, ...]
+    travel: tuple[TipTravel, ...]
+    variants: tuple[str, ...]
+    seconds: dict[str, float]
+
+    @property
+    def maneuvers(self) -> tuple[str, ...]:
+        return tuple(p.maneuver for p in self.patterns)
+
+    def distance(self, maneuver: str, variant: str) -> float:
+        """Travelled distance, m."""
+        for t in self.travel:
+            if t.maneuver == maneuver and t.variant == variant:
+                return t.distance
+        raise KeyError(f"no result for maneuver {maneuver!r} on variant {variant!r}")
+
+    def distances_mm(self) -> dict[str, dict[str, float]]:
+        """maneuver -> variant -> travelled distance, mm (the paper's Figure 10)."""
+        return {
+            m: {v: float(self.distance(m, v) / MM) for v in self.variants} for m in self.maneuvers
+        }
+
+    def to_json(self) -> dict:
+        return {
+            "maneuvers": self.distances_mm(),
+            "asymmetry": asymmetry(self.distances_mm()),
+            "patterns": {p.maneuver: p.to_json() for p in self.patterns},
+            "travel": {
+                m: {t.variant: t.to_json() for t in self.travel if t.maneuver == m}
+                for m in self.maneuvers
+            },
+            "variants": list(self.variants),
+        }
+
+
+Progress = Callable[..., None]
+
+
+def _no_progress(fraction: float, message: str = "", frame=None) -> None:
+    return None
+
+
+def with_fibrosis(postop: PostopModel, variant: FibrosisVariant) -> PostopModel:
+    """The post-op model with fibrosis replaced: elements whose centroid lies within
+    ``variant.extent`` of the sutured wound, stiffness x ``variant.factor`` (same mesh and
+    muscles; the rule of :func:`sim.postop.build_postop`)."""
+    flags = (
+        postop.scar_distance <= variant.extent
+        if variant.extent > 0
+        else np.zeros_like(postop.scar_distance, dtype=bool)
+    )
+    return replace(
+        postop,
+        fibrosis=flags,
+        fibrosis_extent=float(variant.extent),
+        fibrosis_factor=float(variant.factor),
+    )
+
+
+def equilibrium(
+    tongue: TongueModel,
+    excitation: np.ndarray,
+    fibrosis_scale: np.ndarray | None = None,
+    start: np.ndarray | None = None,
+):
+    """Quasi-static equilibrium under gravity of ``tongue`` at bundle excitations (B,), with
+    the elements' stiffness also multiplied by ``fibrosis_scale`` (E,) if given. ``start``
+    (N, 3) m: initial positions. Returns a :class:`sim.fem.static.StaticResult`; raises
+    :class:`sim.muscles.model.MuscleSolveError` when none is found."""
+    from sim.fem.loads import Loads
+    from sim.fem.static import StaticSolveError, solve_static
+    from sim.muscles.model import MuscleSolveError, fe_model
+
+    u = np.asarray(excitation, dtype=float)
+    fe = fe_model(tongue, u, gravity=True)
+    if fibrosis_scale is not None:
+        fe = fe.with_stiffness_scale(fe.scale * np.asarray(fibrosis_scale, dtype=float))
+    terms = (tongue.strings.with_excitation(u),) if u[tongue.strings.strings.bundle].any() else ()
+    try:
+        return solve_static(fe, Loads(forces=terms), x0=start)
+    except StaticSolveError as exc:
+        active = {n: round(float(v), 3) for n, v in zip(tongue.bundle_names, u, strict=True) if v}
+        raise MuscleSolveError(
+            f"no equilibrium for excitations {active or 'none'}"
+            f"{' with fibrosis' if fibrosis_scale is not None else ''}: {exc}"
+        ) from exc
+
+
+def rest_tip(tongue: TongueModel, fibrosis_scale: np.ndarray | None = None):
+    """(tip (3,) m, positions (N, 3) m) of the model at rest under gravity."""
+    res = equilibrium(tongue, np.zeros(len(tongue.bundle_names)), fibrosis_scale)
+    return tongue.tip_position(res.x), res.x
+
+
+def activation_patterns(
+    preop: TongueModel,
+    maneuvers: Sequence[Maneuver],
+    progress: Progress = _no_progress,
+    inverse_options=None,
+) -> tuple[ActivationPattern, ...]:
+    """Each maneuver's excitations by inverse simulation on ``preop`` (every bundle
+    controlled). ``progress(fraction, message)`` is called before each solve."""
+    from sim.inverse.tongue import tongue_inverse
+
+    check_maneuvers(maneuvers)
+    tip0, x0 = rest_tip(preop)
+    out = []
+    for i, m in enumerate(maneuvers):
+        progress(i / len(maneuvers), f"inverse simulation: {m.name}")
+        target = tip0 + m.displacement
+        res = tongue_inverse(preop, target[None], start=x0, options=inverse_options)
+        out.append(
+            ActivationPattern(
+                maneuver=m.name,
+                excitations=dict(res.excitations),
+                rest_tip=tip0,
+                target=target,
+                tip=res.positions[0].copy(),
+                residual=float(res.residual),
+                status=res.status,
+                iterations=int(res.iterations),
+                seconds=float(res.seconds),
+            )
+        )
+    progress(1.0, "inverse simulation done")
+    return tuple(out)
+
+
+def tip_travel(
+    tongue: TongueModel,
+    pattern: ActivationPattern,
+    variant: str,
+    fibrosis_scale: np.ndarray | None = None,
+    rest: tuple[np.ndarray, np.ndarray] | None = None,
+) -> TipTravel:
+    """The tip's travelled distance on ``tongue`` (with ``fibrosis_scale`` (E,), if any)
+    under the pattern's excitations. ``rest``: the variant's (rest tip, rest positions) if
+    already known (:func:`rest_tip`); the forward solve starts from the rest positions."""
+    tip0, x0 = rest if rest is not None else rest_tip(tongue, fibrosis_scale)
+    u = tongue.excitation_vector(pattern.excitations)
+    res = equilibrium(tongue, u, fibrosis_scale, start=x0)
+    tip = tongue.tip_position(res.x)
+    return TipTravel(
+        pattern.maneuver, variant, tip0, tip, float(np.linalg.norm(tip - tip0)), res.iterations
+    )
+
+
+def run_maneuvers(
+    preop: TongueModel,
+    postop: PostopModel | None,
+    maneuvers: Sequence[Maneuver],
+    variants: Sequence[FibrosisVariant],
+    progress: Progress = _no_progress,
+    inverse_options=None,
+) -> ManeuverResult:
+    """The whole maneuver evaluation: activation patterns on ``preop``, then forward
+    simulations on ``preop`` and on ``postop`` with each fibrosis variant (``postop`` None:
+    the pre-op model only). ``progress(fraction, message)`` in [0, 1]."""
+    import time
+
+    variants = tuple(variants) if postop is not None else ()
+    names = [PREOP] + [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names)}")
+    n_inv = len(maneuvers)
+    n_fwd = len(maneuvers) * len(variants) + len(variants)
+    total = 3 * n_inv + n_fwd + 1  # an inverse solve costs ~3 forward solves
+
+    def part(lo: float, hi: float) -> Progress:
+        return lambda f, msg="", frame=None: progress((lo + (hi - lo) * f) / total, msg)
+
+    t0 = time.perf_counter()
+    patterns = activation_patterns(
+        preop, maneuvers, part(0, 3 * n_inv), inverse_options=inverse_options
+    )
+    t1 = time.perf_counter()
+    travel = [
+        TipTravel(
+            p.maneuver, PREOP, p.rest_tip, p.tip, float(np.linalg.norm(p.tip - p.rest_tip)), 0
+        )
+        for p in patterns
+    ]
+    done = 3 * n_inv
+    for v in variants:
+        model = with_fibrosis(postop, v)
+        scale = model.fibrosis_scale() if model.fibrosis_count else None
+        progress(done / total, f"forward simulation: {v.name} at rest")
+        rest = rest_tip(model.tongue, scale)
+        done += 1
+        for p in patterns:
+            progress(done / total, f"forward simulation: {v.name}, {p.maneuver}")
+            travel.append(tip_travel(model.tongue, p, v.name, scale, rest))
+            done += 1
+    progress(1.0, "maneuvers done")
+    return ManeuverResult(
+        tuple(patterns),
+        tuple(travel),
+        tuple(names),
+        {"inverse": t1 - t0, "forward": time.perf_counter() - t1},
+    )
+
+
+def check_maneuvers(maneuvers: Sequence[Maneuver]) -> None:
+    if not maneuvers:
+        raise ManeuverError("give at least one maneuver")
+    names = [m.name for m in maneuvers]
+    if len(set(names)) != len(names):
+        raise ManeuverError(f"maneuver names repeat: {', '.join(names)}")
+
+
+def asymmetry(distances_mm: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """Per variant, the left and right maneuvers' travelled distances (mm) and left minus
+    right; empty without both a ``left`` and a ``right`` maneuver."""
+    if "left" not in distances_mm or "right" not in distances_mm:
+        return {}
+    left, right = distances_mm["left"], distances_mm["right"]
+    return {
+        v: {
+            "left_mm": float(left[v]),
+            "right_mm": float(right[v]),
+            "left_minus_right_mm": float(left[v] - right[v]),
+        }
+        for v in left
+        if v in right
+    }
