@@ -66,15 +66,18 @@ class DynamicsOptions:
     carried into the next step's equations, so errors do not accumulate);
     ``max_iterations`` per step; ``reuse_ratio``: keep the factorisation while each
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
-    least this often (None: only when needed)."""
+    least this often (None: only when needed); ``chord_retry_steps``: after an old
+    factorisation failed to carry a step, refactorise at each step start for this many steps
+    before trying to reuse one again."""
 
     dt: float = 0.01
     rtol: float = 1e-3
     ftol: float = 1e-7
     atol: float = 1e-12
     max_iterations: int = 20
-    reuse_ratio: float = 0.25
+    reuse_ratio: float = 0.5
     refresh_steps: int | None = 25
+    chord_retry_steps: int = 4
     line_search_steps: int = 6
 
     def __post_init__(self) -> None:
@@ -127,6 +130,7 @@ def simulate(
     factor = SparseFactor(symmetric=True)
     edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
+    step_index, chord_retry_at = 0, 0
     t = float(t0)
     end = None if duration is None else t0 + float(duration)
     try:
@@ -175,12 +179,13 @@ def simulate(
                 return np.where(free, g, 0.0), valid
 
             y = x.copy()
-            r, valid = residual(y)
-            if not valid:
-                y = x.copy()
-                r, valid = residual(y)
+            r, _ = residual(y)
             rn = float(np.linalg.norm(r))
             tol = max(opts.rtol * rn, opts.ftol * f_ref) + opts.atol
+            # reuse the previous steps' factor only while that has been paying off
+            if step_index < chord_retry_at:
+                factor.reusable = False
+            carried = factor.reusable
             fresh, its = False, 0
             while rn > tol:
                 if its >= opts.max_iterations:
@@ -195,6 +200,8 @@ def simulate(
                     except SingularMatrixError as exc:
                         raise DynamicSolveError(f"step to t={t1:.4g} s: {exc}") from exc
                     age, fresh = 0, True
+                    if carried:  # the carried factor stalled: skip it for a few steps
+                        carried, chord_retry_at = False, step_index + opts.chord_retry_steps
                     r, _ = residual(y)
                     rn = float(np.linalg.norm(r))
                 dx = -factor.solve(r.reshape(-1)).reshape(-1, 3)
@@ -215,6 +222,7 @@ def simulate(
                 y, rn = y + a * dx, rn_new
             factor.reusable = True
             age += 1
+            step_index += 1
             v = np.where(free, (y - x_start) / dt, 0.0)
             x, t = y, t1
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
