@@ -141,6 +141,18 @@ class Page:
         }})()"""
         return self.evaluate(js)
 
+    def upload(self, path: str) -> None:
+        """Choose ``path`` in the page's (hidden) file input, as the file dialog would."""
+        node = self.call(
+            "Runtime.evaluate", expression="document.querySelector('input[type=file]')"
+        )["result"]
+        if "objectId" not in node:
+            pytest.fail("the page has no file input (the 'Load plan' button)")
+        self.call("DOM.setFileInputFiles", files=[path], objectId=node["objectId"])
+
+    def text_contains(self, text: str) -> bool:
+        return bool(self.evaluate(f"document.body.innerText.includes({json.dumps(text)})"))
+
     def close(self) -> None:
         try:
             self.ws.close()
@@ -232,7 +244,7 @@ def close_notifications(page: Page) -> None:
     )
 
 
-def test_planner_in_a_real_browser(ui, page, chromium):
+def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
     from sim.resection import lateral_border_chain
     from sim.tongue import preop_surface
 
@@ -247,13 +259,12 @@ def test_planner_in_a_real_browser(ui, page, chromium):
     # delineate: click a 20 x 10 mm ellipse on the left lateral border, point by point
     chain = lateral_border_chain(preop_surface(), side="left")
     before = page.screenshot()[0]
-    for u, v in project(view.client.camera, chain * 1e3):
+    for k, (u, v) in enumerate(project(view.client.camera, chain * 1e3)):
         page.click(u, v)
-        time.sleep(0.25)  # as a person would: synthetic clicks a few ms apart get dropped
-    wait_for(
-        lambda: len(view.points) == len(chain) or None,
-        f"all {len(chain)} clicks to reach the server (got {len(view.points)})",
-    )
+        # as a person would, wait to see the point: viser's client sends at most one click
+        # per node every 50 ms and drops the earlier of two clicks that come closer
+        wait_for(lambda k=k: len(view.points) > k or None, f"click {k + 1} on the server")
+    assert len(view.points) == len(chain)
     # each click lands on the surface, within a pixel's worth of the aimed-at point
     np.testing.assert_allclose(np.asarray(view.points), chain, atol=0.5e-3)
     wait_for(lambda: view.volume is not None or None, "the selection and volume preview")
@@ -282,7 +293,7 @@ def test_planner_in_a_real_browser(ui, page, chromium):
         with open(path, "wb") as fh:
             fh.write(page.screenshot()[1])
 
-    # a second tab is a session of its own
+    # a second tab is a session of its own; it loads the first tab's plan from a file
     other = Page(chromium)
     try:
         other.call("Page.navigate", url=f"http://127.0.0.1:{ui.get_port()}/")
@@ -293,6 +304,31 @@ def test_planner_in_a_real_browser(ui, page, chromium):
         assert second.session_id != view.session_id
         assert second.points == [] and list(second.drawn) == ["preop"]
         assert len(view.session.state()["steps"]) == 4
+
+        bad = tmp_path / "bad.json"
+        bad.write_text(
+            json.dumps(
+                {"format": "glossplan-case", "version": 1, "steps": [{"step": "delineation"}]}
+            )
+        )
+        other.upload(str(bad))
+        wait_for(
+            lambda: other.text_contains("Cannot load the plan") or None,
+            "the notification about the bad case file",
+        )
+        assert other.text_contains("expected step 'preop', got 'delineation'")
+        assert not other.text_contains("Traceback")
+        assert list(second.drawn) == ["preop"]
+
+        good = tmp_path / "plan.json"
+        good.write_text(json.dumps(view.session.plan()))
+        other.upload(str(good))
+        wait_for(lambda: "resection" in second.drawn or None, "the loaded plan", timeout=60.0)
+        np.testing.assert_allclose(
+            second.session.state()["steps"][1]["inputs"]["points_mm"],
+            view.session.state()["steps"][1]["inputs"]["points_mm"],
+        )
+        assert second.session_id != view.session_id
     finally:
         other.close()
 

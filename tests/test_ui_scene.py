@@ -102,20 +102,33 @@ def test_ray_hit_finds_the_near_face_of_a_box():
     assert scene.ray_hit(box, (-50.0, 30.0, 0.0), (1.0, 0.0, 0.0)) is None
 
 
+def _check_view(position, look_at, centre):
+    """The camera looks along -VIEW_DIRECTION at a point beside ``centre``: moved right
+    (horizontally, across the view) by PANEL_SHIFT of the camera distance."""
+    d = scene.VIEW_DIRECTION
+    right = np.cross(-d, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    distance = np.linalg.norm(position - look_at)
+    np.testing.assert_allclose((position - look_at) / distance, d, atol=1e-12)
+    np.testing.assert_allclose(look_at - centre, scene.PANEL_SHIFT * distance * right, atol=1e-9)
+
+
 def test_side_by_side_copy_stands_to_the_right_and_clear():
     bounds = np.array([[0.05, -0.03, 0.05], [0.13, 0.03, 0.11]])
     offset = scene.beside_offset(bounds)
     assert abs(offset[2]) < 1e-9  # horizontal
     right = np.cross(-scene.VIEW_DIRECTION, [0.0, 0.0, 1.0])
     np.testing.assert_allclose(np.cross(offset, right), 0.0, atol=1e-9)  # across the view
-    assert offset @ right > np.abs((bounds[1] - bounds[0]) * 1e3 @ right / np.linalg.norm(right))
+    right /= np.linalg.norm(right)
+    width = np.abs((bounds[1] - bounds[0]) * 1e3) @ np.abs(right)  # of the box across the view
+    assert offset @ right > width
     position, look_at = scene.view_of(bounds, offset)
-    np.testing.assert_allclose(look_at, [90.0, 0.0, 80.0] + 0.5 * offset, rtol=1e-6)
+    _check_view(position, look_at, np.array([90.0, 0.0, 80.0]) + 0.5 * offset)
 
 
-def test_view_looks_at_the_box_centre_from_outside():
+def test_view_frames_the_box_from_the_front_left():
     bounds = np.array([[0.05, -0.03, 0.05], [0.13, 0.03, 0.11]])
     position, look_at = scene.view_of(bounds)
-    np.testing.assert_allclose(look_at, [90.0, 0.0, 80.0], rtol=1e-6)
+    _check_view(position, look_at, np.array([90.0, 0.0, 80.0]))
     assert np.linalg.norm(position - look_at) > 0.5 * np.linalg.norm((bounds[1] - bounds[0]) * 1e3)
-    assert position[0] < look_at[0] and position[1] < 0  # in front (tip side), on the left
+    assert position[0] < 90.0 and position[1] < 0  # in front (tip side), on the left

@@ -301,6 +301,11 @@ VIEW_DIRECTION = np.array([-0.55, -0.75, 0.37]) / np.linalg.norm([-0.55, -0.75, 
 """From the scene centre towards the default camera: front-left and above."""
 
 
+PANEL_SHIFT = 0.2
+"""The control panel floats over the right of the canvas: views are moved right by this
+fraction of the camera distance, so what they frame sits in the free part on the left."""
+
+
 def view_of(
     bounds_m: np.ndarray, beside_mm: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -310,18 +315,24 @@ def view_of(
     lo, hi = to_mm(bounds_m).astype(float)
     centre = 0.5 * (lo + hi)
     size = float(np.linalg.norm(hi - lo))
+    distance = 0.85 * size
     if beside_mm is not None:
         centre = centre + 0.5 * np.asarray(beside_mm, dtype=float)
-        size += float(np.linalg.norm(beside_mm))
-    return centre + 0.95 * size * VIEW_DIRECTION, centre
+        distance = 0.68 * (size + float(np.linalg.norm(beside_mm)))
+    look_at = centre + PANEL_SHIFT * distance * _view_right()
+    return look_at + distance * VIEW_DIRECTION, look_at
+
+
+def _view_right() -> np.ndarray:
+    right = np.cross(-VIEW_DIRECTION, [0.0, 0.0, 1.0])
+    return right / np.linalg.norm(right)
 
 
 def beside_offset(bounds_m: np.ndarray) -> np.ndarray:
     """(3,) mm: where to move a second copy of a box (2, 3) m so that it stands to the right
     of the first in the default view, a little apart (horizontal, across the view)."""
-    right = np.cross(-VIEW_DIRECTION, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    extent = float(np.abs(to_mm(bounds_m[1] - bounds_m[0]) @ right))
+    right = _view_right()
+    extent = float(np.abs(to_mm(bounds_m[1] - bounds_m[0])) @ np.abs(right))  # box width
     return 1.15 * extent * right
 
 
