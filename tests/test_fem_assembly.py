@@ -132,3 +132,17 @@ def test_fibre_force_per_excitation_is_the_linear_response_to_excitation():
     # assembled: the applied force of all excitations is G u
     u = model.fibres.excitation
     np.testing.assert_allclose(G @ u, -(internal_forces(model, x) - f0).ravel(), atol=1e-10)
+
+
+@pytest.mark.parametrize("stretch", [0.5, 0.7, 1.3, 1.5, 1.7])
+def test_warp_fibre_law_agrees_with_numpy_on_every_branch(stretch):
+    model, rng = _model(seed=6)
+    fib = model.fibres
+    along_x = np.tile([1.0, 0.0, 0.0], (len(fib), 1))
+    model = model.with_fibres(FibreEntries(fib.element, along_x, fib.excitation, fib.sigma_max))
+    F = np.diag([stretch, stretch**-0.5, stretch**-0.5])
+    x = model.mesh.nodes @ F.T
+    f_np = _numpy_forces(model, x)
+    np.testing.assert_allclose(
+        internal_forces(model, x), f_np, rtol=1e-9, atol=1e-9 * np.abs(f_np).max()
+    )

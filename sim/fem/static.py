@@ -157,16 +157,18 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     return best[:3]
 
 
-def newton(system, x, lam, tol, factor, opts, norms, jacobian=None, residual=None):
-    """Newton iterations at load factor λ from x. Returns (x, converged, iterations).
+def newton(system, x, lam, tol, factor, opts, norms):
+    """Newton iterations on ``system`` at load factor λ from x; returns (x, converged,
+    iterations). ``norms`` receives ‖R‖ per iteration. ``factor`` (a :class:`SparseFactor`)
+    is refreshed with the tangent whenever needed; on entry it may hold a factorisation to
+    reuse (``factor.reusable``)."""
 
-    ``residual(x) -> (R, valid)`` and ``jacobian(x) -> (K, symmetric)`` default to the static
-    system's; the dynamic solver passes its own. ``norms`` receives ‖R‖ per iteration.
-    ``factor`` (a :class:`SparseFactor`) is refreshed with the tangent whenever needed; on
-    entry it may hold a factorisation to reuse (``factor.current`` True).
-    """
-    residual = residual or (lambda y: system.residual(y, lam)[:2])
-    jacobian = jacobian or (lambda y: system.tangent(y, lam))
+    def residual(y):
+        return system.residual(y, lam)[:2]
+
+    def jacobian(y):
+        return system.tangent(y, lam)
+
     r, valid = residual(x)
     if not valid:
         return x, False, 0
