@@ -94,8 +94,12 @@ def element_size_study(
     gravity: bool = True,
     progress=None,
 ) -> ElementSizeStudy:
-    """Run the study (module docstring). ``progress(message)`` is called per solve if given."""
+    """Run the study (module docstring). ``progress(message)`` is called per solve if given.
+    A level counts as unstable when Newton's load continuation needs steps under 1/32."""
+    from sim.fem.static import NewtonOptions
     from sim.muscles.model import MuscleSolveError, simulate_static, voxel_model
+
+    options = NewtonOptions(min_load_step=1.0 / 32.0)
 
     models = {ev: voxel_model(ev * MM3) for ev in element_volumes_mm3}
     rest, passive = {}, {}
@@ -108,11 +112,16 @@ def element_size_study(
         for level in ladder:
             try:
                 results = {}
-                for ev, m in models.items():
+                # coarsest (cheapest) mesh first: an unstable level shows there soonest
+                for ev in sorted(models, reverse=True):
                     if progress:
                         progress(f"{g} at {level:.0%}, {ev:g} mm^3")
                     results[ev] = simulate_static(
-                        m, {g: level}, gravity=gravity, start=passive[ev].x
+                        models[ev],
+                        {g: level},
+                        gravity=gravity,
+                        start=passive[ev].x,
+                        options=options,
                     )
             except MuscleSolveError:
                 continue
@@ -122,7 +131,8 @@ def element_size_study(
             failed.append(g)
             continue
         level, results = done
-        for ev, res in results.items():
+        for ev in element_volumes_mm3:
+            res = results[ev]
             rows.append(
                 ElementSizeRow(
                     group=g,
