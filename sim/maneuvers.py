@@ -20,7 +20,7 @@ e.g. ``7mm_x6`` (:attr:`FibrosisVariant.name`).
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,6 +90,8 @@ class ActivationPattern:
     ``excitations``: bundle -> value in [0, 1]; ``rest_tip``/``target``/``tip`` (3,) m: the
     pre-op rest tip, the target and the tip reached; ``residual`` m; ``status`` of the inverse
     solve (``"reached"``, ``"unreachable"``, ``"iteration limit"``); ``iterations``, ``seconds``.
+    ``positions`` (N, 3) m: the pre-op equilibrium (a warm start for other models; not
+    serialised).
     """
 
     maneuver: str
@@ -101,6 +103,7 @@ class ActivationPattern:
     status: str
     iterations: int
     seconds: float
+    positions: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict:
         return {
@@ -241,13 +244,15 @@ def activation_patterns(
     maneuvers: Sequence[Maneuver],
     progress: Progress = _no_progress,
     inverse_options=None,
+    rest: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[ActivationPattern, ...]:
     """Each maneuver's excitations by inverse simulation on ``preop`` (every bundle
-    controlled). ``progress(fraction, message)`` is called before each solve."""
+    controlled). ``progress(fraction, message)`` is called before each solve. ``rest``: the
+    pre-op (rest tip, rest positions) if known (:func:`rest_tip`)."""
     from sim.inverse.tongue import tongue_inverse
 
     check_maneuvers(maneuvers)
-    tip0, x0 = rest_tip(preop)
+    tip0, x0 = rest if rest is not None else rest_tip(preop)
     out = []
     for i, m in enumerate(maneuvers):
         progress(i / len(maneuvers), f"inverse simulation: {m.name}")
@@ -264,6 +269,7 @@ def activation_patterns(
                 status=res.status,
                 iterations=int(res.iterations),
                 seconds=float(res.seconds),
+                positions=None if res.state is None else np.asarray(res.state.x),
             )
         )
     progress(1.0, "inverse simulation done")
@@ -276,17 +282,57 @@ def tip_travel(
     variant: str,
     fibrosis_scale: np.ndarray | None = None,
     rest: tuple[np.ndarray, np.ndarray] | None = None,
-) -> TipTravel:
+    start: np.ndarray | None = None,
+) -> tuple[TipTravel, np.ndarray]:
     """The tip's travelled distance on ``tongue`` (with ``fibrosis_scale`` (E,), if any)
-    under the pattern's excitations. ``rest``: the variant's (rest tip, rest positions) if
-    already known (:func:`rest_tip`); the forward solve starts from the rest positions."""
+    under the pattern's excitations, and the equilibrium positions (N, 3) m. ``rest``: the
+    variant's (rest tip, rest positions) if already known (:func:`rest_tip`). The forward
+    solve starts from ``start`` (a guess near the solution, e.g. a similar variant's
+    equilibrium) and, should that fail, from the rest positions."""
     tip0, x0 = rest if rest is not None else rest_tip(tongue, fibrosis_scale)
     u = tongue.excitation_vector(pattern.excitations)
-    res = equilibrium(tongue, u, fibrosis_scale, start=x0)
+    res = _solve_from(tongue, u, fibrosis_scale, start, x0)
     tip = tongue.tip_position(res.x)
-    return TipTravel(
+    travel = TipTravel(
         pattern.maneuver, variant, tip0, tip, float(np.linalg.norm(tip - tip0)), res.iterations
     )
+    return travel, res.x
+
+
+def _solve_from(tongue, u, fibrosis_scale, guess, fallback):
+    """Equilibrium from ``guess`` if given and it converges, else from ``fallback``."""
+    from sim.muscles.model import MuscleSolveError
+
+    if guess is not None:
+        try:
+            return equilibrium(tongue, u, fibrosis_scale, start=guess)
+        except MuscleSolveError:
+            pass
+    return equilibrium(tongue, u, fibrosis_scale, start=fallback)
+
+
+def transferred_positions(
+    source: TongueModel, source_x: np.ndarray, target: TongueModel
+) -> np.ndarray:
+    """(N, 3) m: nodal positions of ``target`` carrying the displacement field of ``source``
+    at positions ``source_x`` (trilinear inside the source's elements, inverse-distance
+    weighted over the 4 nearest source nodes outside them); fixed nodes stay at rest. A warm
+    start for solving a similar model (e.g. the post-op model from the pre-op solution)."""
+    from scipy.spatial import cKDTree
+
+    src_mesh, dst_nodes = source.mesh, np.asarray(target.mesh.nodes)
+    displacement = np.asarray(source_x) - src_mesh.nodes
+    emb = source.voxel.embed(dst_nodes)
+    d = np.einsum("pk,pkd->pd", emb.weights, displacement[src_mesh.hexes[emb.element]])
+    outside = emb.weights.min(axis=1) < -1e-9
+    if outside.any():
+        dist, idx = cKDTree(src_mesh.nodes).query(dst_nodes[outside], k=4)
+        w = 1.0 / np.maximum(dist, 1e-12)
+        d[outside] = np.einsum("pk,pkd->pd", w / w.sum(axis=1, keepdims=True), displacement[idx])
+    out = dst_nodes + d
+    fixed = target.mesh.fixed
+    out[fixed] = dst_nodes[fixed]
+    return out
 
 
 def run_maneuvers(
@@ -314,8 +360,11 @@ def run_maneuvers(
         return lambda f, msg="", frame=None: progress((lo + (hi - lo) * f) / total, msg)
 
     t0 = time.perf_counter()
+    progress(0.0, "pre-op model at rest")
+    preop_rest = rest_tip(preop)
+    preop_rest_x = preop_rest[1]
     patterns = activation_patterns(
-        preop, maneuvers, part(0, 3 * n_inv), inverse_options=inverse_options
+        preop, maneuvers, part(0, 3 * n_inv), inverse_options=inverse_options, rest=preop_rest
     )
     t1 = time.perf_counter()
     travel = [
@@ -325,16 +374,39 @@ def run_maneuvers(
         for p in patterns
     ]
     done = 3 * n_inv
-    for v in variants:
+    # warm starts: the variant without fibrosis from the pre-op solutions carried over to the
+    # post-op mesh, each fibrosis variant from the same extent's next softer variant
+    solved: dict[FibrosisVariant, tuple] = {}
+    for v in sorted(variants, key=lambda v: (v.extent > 0, v.extent, v.factor)):
         model = with_fibrosis(postop, v)
         scale = model.fibrosis_scale() if model.fibrosis_count else None
+        parent = _softer(v, solved)
         progress(done / total, f"forward simulation: {v.name} at rest")
-        rest = rest_tip(model.tongue, scale)
+        if parent is None:
+            guess = transferred_positions(preop, preop_rest_x, model.tongue)
+            guesses = [
+                None
+                if p.positions is None
+                else transferred_positions(preop, p.positions, model.tongue)
+                for p in patterns
+            ]
+        else:
+            guess, guesses = solved[parent][0][1], solved[parent][1]
+        x_rest = _solve_from(
+            model.tongue, np.zeros(len(model.tongue.bundle_names)), scale, guess, None
+        ).x
+        rest = (model.tongue.tip_position(x_rest), x_rest)
         done += 1
-        for p in patterns:
+        solutions = []
+        for p, g in zip(patterns, guesses, strict=True):
             progress(done / total, f"forward simulation: {v.name}, {p.maneuver}")
-            travel.append(tip_travel(model.tongue, p, v.name, scale, rest))
+            t, x = tip_travel(model.tongue, p, v.name, scale, rest, start=g)
+            travel.append(t)
+            solutions.append(x)
             done += 1
+        solved[v] = (rest, solutions)
+    order = {name: i for i, name in enumerate(names)}
+    travel.sort(key=lambda t: order[t.variant])
     progress(1.0, "maneuvers done")
     return ManeuverResult(
         tuple(patterns),
@@ -342,6 +414,17 @@ def run_maneuvers(
         tuple(names),
         {"inverse": t1 - t0, "forward": time.perf_counter() - t1},
     )
+
+
+def _softer(v: FibrosisVariant, solved: Mapping) -> FibrosisVariant | None:
+    """The solved variant to warm-start ``v`` from: the same extent's stiffest one softer than
+    ``v``, else the variant without fibrosis; None for that variant itself."""
+    if v.name == POSTOP:
+        return None
+    same = [s for s in solved if s.extent == v.extent and s.factor < v.factor]
+    if same:
+        return max(same, key=lambda s: s.factor)
+    return next((s for s in solved if s.name == POSTOP), None)
 
 
 def check_maneuvers(maneuvers: Sequence[Maneuver]) -> None:

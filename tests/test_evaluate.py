@@ -1,0 +1,232 @@
+"""The patient case and its evaluation (paper, "Patient case", Figure 10): the case file
+validates; the maneuver pipeline's parts behave physically (a translation carries over
+between meshes exactly, scar tissue only slows the tip, the fibrotic region grows with its
+extent); and the whole case runs end to end at 141 mm^3 through ``glossplan evaluate``: every
+travelled distance is positive, no fibrosis moves at least as far as 14 mm x 24 in every
+maneuver, the suture closes, the post-op volume is the pre-op volume minus the resection, and
+the report files are complete."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from app.evaluate import evaluate_case, load_case, with_element_volume
+from app.session import load_case_schema, validate_case
+from app.steps import registry
+from sim.maneuvers import (
+    FibrosisVariant,
+    Maneuver,
+    ManeuverError,
+    asymmetry,
+    equilibrium,
+    tip_travel,
+    transferred_positions,
+    with_fibrosis,
+)
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+CASE_PATH = CASES / "patient_t1_right.json"
+COARSE_MM3 = 141.0
+PAPER_VARIANTS = ["postop"] + [f"{e}mm_x{f}" for e in (7, 14) for f in (6, 12, 24)]
+
+
+def test_case_file_validates_and_is_the_papers_patient():
+    case = load_case(CASE_PATH)
+    planned = validate_case(case, registry(), load_case_schema())
+    steps = {spec.name: inputs for spec, inputs in planned}
+    assert list(steps) == [s.name for s in registry()]
+    # a T1 lesion on the right lateral border: the delineation lies at y > 0 and spans ~2 cm
+    points = np.asarray(steps["delineation"]["points_mm"])
+    assert (points[:, 1] > 0).all()
+    assert 15.0 <= np.ptp(points[:, 0]) <= 25.0
+    man = steps["maneuvers"]
+    names = [m["name"] for m in man["maneuvers"]]
+    assert {"forward", "up", "down", "left", "right"} <= set(names)
+    variants = [
+        FibrosisVariant(v["extent_mm"] * 1e-3, v["factor"]).name for v in man["fibrosis_variants"]
+    ]
+    assert ["postop"] + variants == PAPER_VARIANTS
+
+
+def test_element_volume_override_and_bad_cases():
+    case = load_case(CASE_PATH)
+    before = copy.deepcopy(case)
+    coarse = with_element_volume(case, COARSE_MM3)
+    assert case == before
+    by_step = {s["step"]: s.get("inputs", {}) for s in coarse["steps"]}
+    assert by_step["preop"]["element_volume_mm3"] == COARSE_MM3
+    assert by_step["postop"]["element_volume_mm3"] == COARSE_MM3
+    with pytest.raises(ValueError, match="element volume must be positive"):
+        with_element_volume(case, -1.0)
+    with pytest.raises(ValueError, match="maneuvers"):
+        evaluate_case(load_case(CASES / "example_lateral_border.json"))
+    broken = copy.deepcopy(case)
+    broken["steps"][-1]["inputs"]["fibrosis_variants"][0]["factor"] = 0.5
+    with pytest.raises(ValueError, match="fibrosis_variants"):
+        evaluate_case(broken)
+
+
+def test_maneuver_and_variant_values():
+    assert FibrosisVariant(0.0, 1.0).name == "postop"
+    assert FibrosisVariant(7e-3, 6.0).name == "7mm_x6"
+    assert FibrosisVariant(14e-3, 24.0).name == "14mm_x24"
+    with pytest.raises(ManeuverError, match="extent"):
+        FibrosisVariant(-1e-3, 6.0)
+    with pytest.raises(ManeuverError, match="factor"):
+        FibrosisVariant(7e-3, 0.5)
+    with pytest.raises(ManeuverError, match="zero"):
+        Maneuver("up", (0.0, 0.0, 0.0))
+    with pytest.raises(ManeuverError, match="3 finite"):
+        Maneuver("up", (0.0, float("nan"), 1.0))
+    d = {"left": {"preop": 8.0, "postop": 7.0}, "right": {"preop": 8.0, "postop": 7.5}}
+    a = asymmetry(d)
+    np.testing.assert_allclose(a["postop"]["left_minus_right_mm"], -0.5)
+    np.testing.assert_allclose(a["preop"]["left_minus_right_mm"], 0.0)
+    assert asymmetry({"up": {"preop": 1.0}}) == {}
+
+
+@pytest.fixture(scope="module")
+def coarse_models():
+    from sim.muscles.model import voxel_model
+
+    return voxel_model(COARSE_MM3 * 1e-9), voxel_model(100e-9)
+
+
+def test_translation_carries_over_between_meshes_exactly(coarse_models):
+    a, b = coarse_models
+    shift = np.array([1.0e-3, -2.0e-3, 0.5e-3])
+    x_a = a.mesh.nodes + shift
+    x_b = transferred_positions(a, x_a, b)
+    free = np.setdiff1d(np.arange(b.mesh.node_count), b.mesh.fixed)
+    np.testing.assert_allclose(
+        x_b[free] - b.mesh.nodes[free], np.tile(shift, (len(free), 1)), atol=1e-12
+    )
+    np.testing.assert_allclose(x_b[b.mesh.fixed], b.mesh.nodes[b.mesh.fixed], atol=0)
+    # on its own mesh the transfer is the identity
+    own = np.setdiff1d(np.arange(a.mesh.node_count), a.mesh.fixed)
+    np.testing.assert_allclose(transferred_positions(a, x_a, a)[own], x_a[own], atol=1e-12)
+
+
+def _postop_of(model, scar_points):
+    from sim.postop import PostopModel, scar_distances
+
+    d = scar_distances(model.mesh.centroids(), scar_points)
+    return PostopModel(model, np.zeros(len(d), dtype=bool), 0.0, 1.0, d)
+
+
+def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
+    from sim.maneuvers import ActivationPattern, rest_tip
+
+    model, _ = coarse_models
+    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
+    postop = _postop_of(model, scar)
+    counts = [
+        with_fibrosis(postop, FibrosisVariant(e, 6.0)).fibrosis_count
+        for e in (0, 7e-3, 14e-3, 21e-3)
+    ]
+    assert counts[0] == 0 and all(b > a for a, b in zip(counts, counts[1:], strict=False))
+    pattern = ActivationPattern(
+        "forward", {"GGP": 0.3}, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, "reached", 0, 0.0
+    )
+    distances = []
+    for factor in (1.0, 6.0, 24.0):
+        fib = with_fibrosis(postop, FibrosisVariant(14e-3, factor))
+        scale = fib.fibrosis_scale()
+        travel, x = tip_travel(model, pattern, "v", scale, rest_tip(model, scale))
+        distances.append(travel.distance)
+        assert travel.distance > 1e-3
+    assert distances[0] > distances[1] > distances[2]
+    # factor 1 is the same model as no fibrosis at all
+    plain, _ = tip_travel(model, pattern, "postop")
+    np.testing.assert_allclose(distances[0], plain.distance, rtol=1e-6)
+    # a warm start from another solution reaches the same equilibrium
+    u = model.excitation_vector(pattern.excitations)
+    again = equilibrium(model, u, fib.fibrosis_scale(), start=x)
+    np.testing.assert_allclose(model.tip_position(again.x), model.tip_position(x), atol=1e-7)
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    from app.cli import main
+
+    out = tmp_path_factory.mktemp("evaluate")
+    rc = main(
+        [
+            "evaluate",
+            str(CASE_PATH),
+            "--out",
+            str(out),
+            "--element-volume",
+            str(COARSE_MM3),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_evaluate_travelled_distances(evaluated):
+    _, results = evaluated
+    man = results["maneuvers"]
+    assert set(man) == {"forward", "up", "down", "left", "right", "retraction"}
+    for name, row in man.items():
+        assert list(row) == ["preop"] + PAPER_VARIANTS, name
+        assert all(v > 0 for v in row.values()), (name, row)
+        assert row["postop"] >= row["14mm_x24"], (name, row)
+        # the pre-op model reaches the target: 8 mm from rest
+        np.testing.assert_allclose(row["preop"], 8.0, atol=0.2)
+    for name, inv in results["inverse"].items():
+        assert inv["status"] == "reached", (name, inv)
+    assert set(results["asymmetry"]) == {"preop", *PAPER_VARIANTS}
+    np.testing.assert_allclose(results["asymmetry"]["preop"]["left_minus_right_mm"], 0.0, atol=0.2)
+
+
+def test_evaluate_surgery_checks(evaluated):
+    _, r = evaluated
+    for stage in ("preop", "resection", "suture", "postop", "maneuvers"):
+        assert r["stages"][stage] > 0
+    assert r["resection"]["surface_watertight"]
+    assert 0.2 < r["resection"]["removed_volume_cm3"] < 2.0
+    assert r["suture"]["max_gap_mm"] < 0.5
+    assert r["suture"]["self_intersections"] == 0
+    assert r["postop"]["watertight"]
+    np.testing.assert_allclose(
+        r["postop"]["volume_cm3"], r["postop"]["expected_volume_cm3"], rtol=0.05
+    )
+    assert (
+        r["fibrosis"]["14mm_x24"]["element_count"] > r["fibrosis"]["7mm_x24"]["element_count"] > 0
+    )
+
+
+def test_evaluate_writes_report_csv_and_meshes(evaluated):
+    out, r = evaluated
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 2 and "<script" not in page
+    assert r["software_version"] in page and "14mm_x24" in page
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert len(rows) == 6 * 8
+    got = {(row["maneuver"], row["variant"]): float(row["travelled_distance_mm"]) for row in rows}
+    np.testing.assert_allclose(
+        got[("left", "14mm_x24")], r["maneuvers"]["left"]["14mm_x24"], atol=1e-4
+    )
+    post = trimesh.load(out / "meshes" / "postop_surface.stl", force="mesh")
+    assert post.is_watertight
+    # files are in millimetres
+    np.testing.assert_allclose(abs(post.volume) / 1e3, r["postop"]["volume_cm3"], rtol=0.02)
+    for name in (
+        "preop_surface",
+        "resected_surface",
+        "removed",
+        "sutured_surface",
+        "fibrosis_7mm",
+        "fibrosis_14mm",
+    ):
+        assert (out / "meshes" / f"{name}.stl").stat().st_size > 0, name
