@@ -119,6 +119,7 @@ def _facing_plates(gap):
         side,
         stiffness=100.0,
         thickness=0.1 * MM,
+        softness=1e-4 * MM,
         reach=3 * MM,
         node_count=50,
     )
@@ -130,17 +131,38 @@ def test_wall_contact_pushes_walls_apart_and_balances():
     f, _ = term.forces(x)
     np.testing.assert_allclose(f, 0)  # apart: no contact
     term, x = _facing_plates(gap=-0.2 * MM)  # interpenetrating by 0.2 mm
+    _, phi, chi, _ = term.gaps(x)
+    np.testing.assert_allclose(phi, -0.2 * MM, rtol=1e-12)
     f, dfdx = term.forces(x)
     np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-14)
-    # every vertex is pushed back along its own side: lower down, upper up, by k (t - phi)
-    # from both pairing directions
-    np.testing.assert_allclose(f[:25, 2], -2 * 100.0 * 0.3 * MM, rtol=1e-9)
-    np.testing.assert_allclose(f[25:, 2], 2 * 100.0 * 0.3 * MM, rtol=1e-9)
-    # tangent along the normal direction (normals unchanged by a rigid z shift of one plate)
+    # each plate is pushed back to its own side: the lower down, the upper up, each sample by
+    # k chi (t - phi) itself plus the same total as reaction from the other plate's samples
+    push = 100.0 * chi * (0.1 * MM + 0.2 * MM)
+    np.testing.assert_allclose(f[:25, 2].sum(), -push[:25].sum() - push[25:].sum(), rtol=1e-12)
+    assert (f[:25, 2] < 0).all() and (f[25:, 2] > 0).all()
+    np.testing.assert_allclose(f[:, :2], 0, atol=1e-15)
+    # the tangent predicts the change under a rigid shift of one plate along the normal: exactly
+    # for each plate's total, and per vertex up to the lagged redistribution of the reactions
     dx = np.zeros_like(x)
     dx[25:, 2] = 1e-6 * MM
     f2, _ = term.forces(x + dx)
-    np.testing.assert_allclose(f2 - f, (dfdx @ dx.ravel()).reshape(-1, 3), atol=1e-15)
+    predicted = (dfdx @ dx.ravel()).reshape(-1, 3)
+    np.testing.assert_allclose((f2 - f)[:25].sum(0), predicted[:25].sum(0), rtol=1e-6, atol=1e-15)
+    np.testing.assert_allclose(f2 - f, predicted, rtol=5e-3, atol=1e-15)
+    # symmetric tangent (the energy's Hessian with lagged weights)
+    np.testing.assert_allclose((dfdx - dfdx.T).toarray(), 0, atol=1e-12)
+
+
+def test_wall_contact_is_continuous_as_walls_slide():
+    term, x = _facing_plates(gap=-0.2 * MM)
+    totals = []
+    for shift in np.linspace(0, 1 * MM, 41):
+        y = x.copy()
+        y[25:, 0] += shift
+        f, _ = term.forces(y)
+        totals.append(np.abs(f[:25, 2]).sum())
+    jumps = np.abs(np.diff(totals))
+    assert jumps.max() < 0.1 * max(totals)
 
 
 def test_ring_targets_meet_on_the_plane():

@@ -7,12 +7,22 @@ walls pass through each other). A sample is a fixed barycentric combination of i
 three vertices, which are themselves embedded in the FE mesh, so it stays on the deformed
 surface. Faces are split into the two walls by the side of the suture plane they start on.
 
-At every evaluation each sample of one wall is paired with the nearest sample of the other;
-with the other face's outward unit normal ``n`` (lagged: taken at the current state and held
-fixed for the tangent) the signed gap is ``phi = (q_a - q_b) . n``. A pair is in contact when
-``phi < thickness``, the two faces face each other (``n_a . n_b < 0``) and the samples are
-closer than ``reach``; the penalty energy ``k/2 (thickness - phi)^2`` pushes them apart along
-``n``, equally and oppositely. Both directions (wall +1 against wall -1 and back) count.
+Gap of sample ``a`` to the other wall: a kernel-weighted mean over the other wall's samples
+``b`` within ``reach`` of the signed distances to their tangent planes::
+
+    phi_a = sum_b w_ab (q_a - q_b) . n_b / W_a,    W_a = sum_b w_ab,
+    w_ab = (1 - |q_a - q_b|^2 / reach^2)^2 * max(0, -n_a . n_b)
+
+(``n`` outward unit face normals; the last factor keeps only faces that face each other).
+Penalty: the force on ``phi_a`` is ``k chi_a s(thickness - phi_a)`` with the softplus ``s(u) =
+w log(1 + exp(u / w))`` of width ``w = softness`` (a smoothed ``max(0, u)``: the contact
+stiffens gradually from ``w`` before touching, so a Newton iteration sees it coming) and
+``chi_a = min(1, W_a)``, so the force fades as the other wall leaves the reach. Weights,
+normals and ``chi`` are lagged (taken at the current state, held fixed in the tangent);
+everything is continuous in the positions, which a Newton line search needs (nearest-pair
+contact jumps whenever the nearest sample changes). Forces are equal and opposite: a is pushed
+along the mean normal of the other wall, the b's back along theirs. Both walls are evaluated
+against each other.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from sim.suture.embedded import NodeCombination, differences, scatter
+from sim.suture.embedded import NodeCombination
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -74,13 +84,13 @@ def sample_combinations(
 
 @dataclass(frozen=True)
 class WallContact:
-    """Penalty contact between the samples of two walls.
+    """Penalty contact between the samples of two walls (see the module docstring).
 
     ``surface``: every surface vertex as a node combination; ``faces`` (F, 3): the surface
     triangles; ``samples``: the contact samples as node combinations, ``sample_face`` (K,)
-    their faces and ``sample_side`` (K,) their wall (+1 or -1). ``stiffness`` N/m per pair,
-    ``thickness`` and ``reach`` m. ``forces(x)``: nodal positions ``x`` (N, 3) ->
-    ``(f (N, 3), df/dx (3N, 3N) csr)`` (lagged normals).
+    their faces and ``sample_side`` (K,) their wall (+1 or -1). ``stiffness`` N/m per
+    sample, ``thickness``, ``softness`` and ``reach`` m. ``forces(x)``: nodal positions
+    ``x`` (N, 3) -> ``(f (N, 3), df/dx (3N, 3N) csr)`` (lagged weights and normals).
     """
 
     surface: NodeCombination
@@ -90,48 +100,98 @@ class WallContact:
     sample_side: np.ndarray
     stiffness: float
     thickness: float
+    softness: float
     reach: float
     node_count: int
 
     def __post_init__(self):
         if not (np.isfinite(self.stiffness) and self.stiffness > 0):
             raise ValueError(f"contact stiffness must be > 0 N/m, got {self.stiffness!r}")
-        if not (self.thickness >= 0 and self.reach > self.thickness):
-            raise ValueError("contact needs 0 <= thickness < reach (m)")
+        if not (self.thickness >= 0 and self.softness > 0 and self.reach > self.thickness):
+            raise ValueError("contact needs 0 <= thickness < reach and softness > 0 (m)")
 
-    def pairs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Active pairs at nodal positions ``x``: (sample a (P,), sample b (P,), unit normal
-        (P, 3) along which a is pushed, gap phi (P,) m)."""
-        p = self.samples.values(x)
+    def _normals(self, x: np.ndarray) -> np.ndarray:
         used = np.unique(self.sample_face)
-        verts = self.surface.subset(np.unique(self.faces[used])).values(x)
+        corners = np.unique(self.faces[used])
         lookup = np.full(len(self.surface), -1, dtype=np.int64)
-        lookup[np.unique(self.faces[used])] = np.arange(len(verts))
+        lookup[corners] = np.arange(len(corners))
+        verts = self.surface.subset(corners).values(x)
         normals = np.zeros((len(self.faces), 3))
         normals[used] = face_normals(verts, lookup[self.faces[used]])
-        n_sample = normals[self.sample_face]
-        plus = np.flatnonzero(self.sample_side > 0)
-        minus = np.flatnonzero(self.sample_side < 0)
-        out = []
-        for mine, other in ((plus, minus), (minus, plus)):
+        return normals[self.sample_face]
+
+    def gaps(self, x: np.ndarray):
+        """At nodal positions ``x``: (sample a (P,), gap phi (P,) m, chi (P,), and the
+        neighbour lists as (row in a (Q,), sample b (Q,), normalised weight (Q,))) for the
+        samples with at least one facing neighbour."""
+        p = self.samples.values(x)
+        n = self._normals(x)
+        rows_a, rows_b = [], []
+        for s in (1, -1):
+            mine = np.flatnonzero(self.sample_side == s)
+            other = np.flatnonzero(self.sample_side == -s)
             if len(mine) == 0 or len(other) == 0:
                 continue
-            dist, j = cKDTree(p[other]).query(p[mine], distance_upper_bound=self.reach)
-            ok = np.isfinite(dist)
-            a, b = mine[ok], other[j[ok]]
-            n = n_sample[b]
-            phi = np.einsum("kd,kd->k", p[a] - p[b], n)
-            facing = np.einsum("kd,kd->k", n_sample[a], n) < 0.0
-            active = facing & (phi < self.thickness)
-            out.append((a[active], b[active], n[active], phi[active]))
-        if not out:
+            near = cKDTree(p[mine]).sparse_distance_matrix(
+                cKDTree(p[other]), self.reach, output_type="ndarray"
+            )
+            rows_a.append(mine[near["i"]])
+            rows_b.append(other[near["j"]])
+        if not rows_a or sum(len(r) for r in rows_a) == 0:
             z = np.zeros(0, dtype=np.int64)
-            return z, z, np.zeros((0, 3)), np.zeros(0)
-        return tuple(np.concatenate(parts) for parts in zip(*out, strict=True))
+            return z, np.zeros(0), np.zeros(0), (z, z, np.zeros(0))
+        a, b = np.concatenate(rows_a), np.concatenate(rows_b)
+        d2 = np.einsum("kd,kd->k", p[a] - p[b], p[a] - p[b])
+        w = (1.0 - d2 / self.reach**2) ** 2 * np.maximum(0.0, -np.einsum("kd,kd->k", n[a], n[b]))
+        ok = w > 0
+        a, b, w = a[ok], b[ok], w[ok]
+        samples, row = np.unique(a, return_inverse=True)
+        W = np.bincount(row, weights=w, minlength=len(samples))
+        signed = np.einsum("kd,kd->k", p[a] - p[b], n[b])
+        phi = np.bincount(row, weights=w * signed, minlength=len(samples)) / W
+        return samples, phi, np.minimum(1.0, W), (row, b, w / W[row])
 
     def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
-        a, b, n, phi = self.pairs(x)
-        combo = differences(self.samples.subset(a), self.samples.subset(b))
-        f = (self.stiffness * (self.thickness - phi))[:, None] * n
-        k = self.stiffness * n[:, :, None] * n[:, None, :]
-        return scatter(combo, f, -k, self.node_count)
+        n3 = 3 * self.node_count
+        samples, phi, chi, (row, b, wn) = self.gaps(x)
+        u = (self.thickness - phi) / self.softness
+        active = u > -8.0
+        force = np.zeros((self.node_count, 3))
+        if not active.any():
+            return force, sp.csr_matrix((n3, n3))
+        n = self._normals(x)
+        keep = active[row]
+        row, b, wn = row[keep], b[keep], wn[keep]
+        index = np.full(len(samples), -1, dtype=np.int64)
+        index[active] = np.arange(active.sum())
+        row = index[row]
+        samples, chi, u = samples[active], chi[active], u[active]
+        P = len(samples)
+        # gradient of phi_a: + mean normal on a's nodes, - w n_b on each b's nodes
+        mean_n = np.zeros((P, 3))
+        np.add.at(mean_n, row, wn[:, None] * n[b])
+        na, wa = self.samples.nodes[samples], self.samples.weights[samples]  # (P, M)
+        nb, wb = self.samples.nodes[b], self.samples.weights[b]  # (Q, M)
+        d = np.arange(3)
+        r_a = np.broadcast_to(np.arange(P)[:, None, None], na.shape + (3,))
+        c_a = 3 * na[:, :, None] + d
+        v_a = wa[:, :, None] * mean_n[:, None, :]
+        r_b = np.broadcast_to(row[:, None, None], nb.shape + (3,))
+        c_b = 3 * nb[:, :, None] + d
+        v_b = -(wb * wn[:, None])[:, :, None] * n[b][:, None, :]
+        G = sp.csr_matrix(
+            (
+                np.concatenate([v_a.ravel(), v_b.ravel()]),
+                (
+                    np.concatenate([r_a.ravel(), r_b.ravel()]),
+                    np.concatenate([c_a.ravel(), c_b.ravel()]),
+                ),
+            ),
+            shape=(P, n3),
+        )
+        k = self.stiffness * chi
+        push = self.softness * np.logaddexp(0.0, u)  # softplus
+        slope = 0.5 * (1.0 + np.tanh(0.5 * u))  # its derivative, the logistic function
+        f = G.T @ (k * push)
+        dfdx = -(G.T @ sp.diags(k * slope) @ G)
+        return f.reshape(-1, 3), dfdx.tocsr()
