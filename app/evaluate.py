@@ -223,6 +223,15 @@ def results_of(
     }
 
 
+def fibrosis_extents_mm(fibrosis_variants: list[dict], postop) -> list[float]:
+    """The distinct fibrosis extents (mm) to draw: those of the maneuver variants, else the
+    post-op step's own (none when that is 0)."""
+    extents = sorted({float(v["extent_mm"]) for v in fibrosis_variants})
+    if not extents and postop.fibrosis_extent > 0:
+        extents = [postop.fibrosis_extent / MM]
+    return extents
+
+
 def _mm_views(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
     """The report's shape pictures: title -> (vertices mm, faces, grey face mask)."""
     from app.steps.postop import fibrosis_faces
@@ -247,13 +256,8 @@ def _mm_views(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
         wound,
     )
     vm = postop.voxel
-    largest = {}
-    for v in fibrosis_variants:
-        largest[float(v["extent_mm"])] = max(largest.get(float(v["extent_mm"]), 1.0), v["factor"])
-    for extent_mm in sorted(largest) or [postop.fibrosis_extent / MM]:
-        model = with_fibrosis(
-            postop, FibrosisVariant(extent_mm * MM, float(largest.get(extent_mm, 1.0)))
-        )
+    for extent_mm in fibrosis_extents_mm(fibrosis_variants, postop):
+        model = with_fibrosis(postop, FibrosisVariant(extent_mm * MM, 2.0))
         views[f"post-op (grey: fibrosis {extent_mm:g} mm)"] = (
             np.asarray(vm.surface_vertices) / MM,
             np.asarray(vm.surface_faces),
@@ -277,7 +281,7 @@ def meshes_of(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
         "sutured_surface.stl": sutured_surface(values["suture"]),
         "postop_surface.stl": postop_surface(postop),
     }
-    for extent_mm in sorted({float(v["extent_mm"]) for v in fibrosis_variants}):
+    for extent_mm in fibrosis_extents_mm(fibrosis_variants, postop):
         model = with_fibrosis(postop, FibrosisVariant(extent_mm * MM, 2.0))
         out[f"fibrosis_{extent_mm:g}mm.stl"] = fibrosis_surface(model)
     return out

@@ -121,20 +121,33 @@ class ActivationPattern:
 @dataclass(frozen=True)
 class TipTravel:
     """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m, ``distance`` m between
-    them, Newton ``iterations`` of the forward solve."""
+    them (the travelled distance), ``along`` m: its component along the maneuver's direction
+    (the pre-op target's), Newton ``iterations`` of the forward solve."""
 
     maneuver: str
     variant: str
     rest_tip: np.ndarray
     tip: np.ndarray
     distance: float
+    along: float
     iterations: int
+
+    @staticmethod
+    def of(pattern: ActivationPattern, variant: str, rest_tip, tip, iterations: int) -> TipTravel:
+        d = np.asarray(tip) - np.asarray(rest_tip)
+        direction = pattern.target - pattern.rest_tip
+        n = float(np.linalg.norm(direction))
+        along = float(d @ direction / n) if n > 0 else 0.0
+        return TipTravel(
+            pattern.maneuver, variant, rest_tip, tip, float(np.linalg.norm(d)), along, iterations
+        )
 
     def to_json(self) -> dict:
         return {
             "rest_tip_mm": (self.rest_tip / MM).tolist(),
             "tip_mm": (self.tip / MM).tolist(),
             "travelled_distance_mm": float(self.distance / MM),
+            "along_direction_mm": float(self.along / MM),
             "iterations": int(self.iterations),
         }
 
@@ -293,10 +306,7 @@ def tip_travel(
     u = tongue.excitation_vector(pattern.excitations)
     res = _solve_from(tongue, u, fibrosis_scale, start, x0)
     tip = tongue.tip_position(res.x)
-    travel = TipTravel(
-        pattern.maneuver, variant, tip0, tip, float(np.linalg.norm(tip - tip0)), res.iterations
-    )
-    return travel, res.x
+    return TipTravel.of(pattern, variant, tip0, tip, res.iterations), res.x
 
 
 def _solve_from(tongue, u, fibrosis_scale, guess, fallback):
@@ -367,12 +377,7 @@ def run_maneuvers(
         preop, maneuvers, part(0, 3 * n_inv), inverse_options=inverse_options, rest=preop_rest
     )
     t1 = time.perf_counter()
-    travel = [
-        TipTravel(
-            p.maneuver, PREOP, p.rest_tip, p.tip, float(np.linalg.norm(p.tip - p.rest_tip)), 0
-        )
-        for p in patterns
-    ]
+    travel = [TipTravel.of(p, PREOP, p.rest_tip, p.tip, p.iterations) for p in patterns]
     done = 3 * n_inv
     # warm starts: the variant without fibrosis from the pre-op solutions carried over to the
     # post-op mesh, each fibrosis variant from the same extent's next softer variant
