@@ -17,6 +17,7 @@ import subprocess
 import tempfile
 import time
 import urllib.request
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -244,6 +245,53 @@ def close_notifications(page: Page) -> None:
     )
 
 
+def stream_two_frames(view) -> dict:
+    """Emit, as the session does while suturing, a running job and two frames (the first with
+    the faces) of the resected surface whose force points (the border vertices Pv) move
+    halfway to their targets on the closure plane; returns the last frame and the job."""
+    from app.steps.suture import frame_event
+
+    resection = view.session.value("resection")
+    vm = resection.voxel_mesh
+    points = np.asarray(resection.border)
+    closure = resection.closure
+    side = (points - closure.start) @ closure.plane_normal
+    targets = points - side[:, None] * closure.plane_normal
+    job = {
+        "job_id": "streamtest0000ab",
+        "kind": "step",
+        "step": "suture",
+        "status": "running",
+        "progress": 0.5,
+        "message": "pulling",
+        "error": None,
+        "created": 0.0,
+        "updated": 0.0,
+    }
+    view._on_event({"type": "job", "job": job})
+    frame = None
+    for step, t in enumerate((0.0, 0.5)):
+        moved = np.array(vm.surface_vertices, dtype=float)
+        pulled = points + t * (targets - points)
+        moved[np.argmin(np.linalg.norm(moved[:, None] - points[None], axis=2), axis=0)] = pulled
+        frame = frame_event(
+            SimpleNamespace(
+                stage="pull",
+                step=step,
+                time=0.01 * step,
+                progress=0.5,
+                surface_vertices=moved,
+                force_points=pulled,
+                targets=targets,
+                knots=np.zeros((0, 2, 3)),
+                max_target_distance=float(np.abs(side).max() * (1 - t)),
+            ),
+            vm.surface_faces if step == 0 else None,
+        )
+        view._on_event({"type": "frame", "job_id": job["job_id"], "frame": frame})
+    return {**frame, "job": job}
+
+
 def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
     from sim.resection import lateral_border_chain
     from sim.tongue import preop_surface
@@ -272,6 +320,21 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         page, lambda s: changed_fraction(before, s) > 0.002, "the selection and volume on screen"
     )
 
+    # drag the apex 3 mm and the first halfway vertex 2 mm deeper (the handles' callbacks
+    # on the server; dragging a gizmo with synthetic mouse events is not reliable)
+    vol = view.volume
+    view.painter.post(
+        "test-drag-apex", lambda: view._apply_drag("apex", vol.apex - 3e-3 * vol.normal, "end")
+    )
+    assert view.painter.idle(TIMEOUT)
+    np.testing.assert_allclose(view.volume.params.apex_depth, vol.params.apex_depth + 3e-3)
+    np.testing.assert_allclose(view.panel.apex_depth_mm.value, vol.params.apex_depth / 1e-3 + 3)
+    down = view.volume.halfway[0] - 2e-3 * vol.normal
+    view.painter.post("test-drag-halfway", lambda: view._apply_drag("halfway", down, "end"))
+    assert view.painter.idle(TIMEOUT)
+    assert view.volume is not None, view.draft_error
+    np.testing.assert_allclose(view.volume.halfway[0], down, atol=1e-12)
+
     # resect through the page's button: the draft is recorded by the session, the job runs
     page.click(*wait_for(lambda: page.centre_of("1. Resect", "button"), "the Resect button"))
     wait_for(lambda: "resection" in view.drawn or None, "the resection", timeout=60.0)
@@ -284,6 +347,9 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
     ]
     np.testing.assert_allclose(state["steps"][1]["inputs"]["points_mm"], chain * 1e3, atol=0.5)
     np.testing.assert_array_equal(view.session.value("delineation").faces, view.selection.faces)
+    recorded = state["steps"][2]["inputs"]
+    np.testing.assert_allclose(recorded["apex_depth_mm"], vol.params.apex_depth / 1e-3 + 3)
+    np.testing.assert_allclose(recorded["halfway_offsets_mm"][0], -2.0 * vol.normal, atol=1e-9)
     resected = screenshot_when(
         page, lambda s: changed_fraction(after, s) > 0.01, "the resected tongue beside"
     )
@@ -292,6 +358,23 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         time.sleep(1.0)
         with open(path, "wb") as fh:
             fh.write(page.screenshot()[1])
+
+    # suturing streams frames: fed here as the session emits them (the surface of the
+    # resected tongue with its border vertices pulled towards the closure plane)
+    streamed = stream_two_frames(view)
+    frames = screenshot_when(
+        page, lambda s: changed_fraction(resected, s) > 0.001, "the streamed suturing frame"
+    )
+    handle = view.scene.get_handle_by_name("/postop/suture/tongue")
+    np.testing.assert_allclose(handle.vertices, streamed["surface_vertices_mm"], atol=1e-3)
+    assert len(view.scene.get_handle_by_name("/postop/suture/forces").points) == len(
+        streamed["force_points_mm"]
+    )
+    view._on_event({"type": "job", "job": {**streamed["job"], "status": "cancelled"}})
+    screenshot_when(
+        page, lambda s: changed_fraction(frames, s) > 0.001, "the frames gone after the cancel"
+    )
+    assert view.scene.get_handle_by_name("/postop/suture") is None
 
     # a second tab is a session of its own; it loads the first tab's plan from a file
     other = Page(chromium)

@@ -283,64 +283,65 @@ class TabView:
 
     def refresh_draft(self) -> None:
         """Preview the draft steps that are not done: the selection of the clicked points and
-        the volume under it; say what is wrong with the draft, if anything."""
+        the volume under it; say what is wrong with the draft, if anything. The new selection
+        and volume replace the shown ones together, at the end."""
         done = self.done()
-        if "preop" not in done:
+        if "preop" not in done or "resection_volume" in done:
             return
+        selection, volume, error = self.selection, None, None
         if "delineation" not in done:
             draw.draw_delineation(self.scene, "/plan/delineation", np.reshape(self.points, (-1, 3)))
-            self.selection = self.volume = None
             values = self.session.values("preop")
+            selection = None
             if len(self.points) < 3:
-                self._set_draft_error(f"{len(self.points)} of at least 3 points clicked")
+                error = f"click at least 3 points ({len(self.points)} so far)"
             else:
                 try:
-                    self.selection = self.preview(
-                        "delineation", {"points_mm": self._points_mm()}, values
-                    )
+                    inputs = {"points_mm": self._points_mm()}
+                    selection = self.preview("delineation", inputs, values)
                 except ValueError as exc:
-                    self._set_draft_error(str(exc))
-            self._draw_selection()
-            if self.selection is None:
-                self._draw_volume()
-                return
-            values = {**values, "delineation": self.selection}
-        elif "resection_volume" not in done:
-            values = self.session.values("delineation")
+                    error = str(exc)
+            values = {**values, "delineation": selection}
         else:
-            return
-        try:
-            self.volume = self.preview("resection_volume", self.volume_inputs(), values)
-            self._set_draft_error(None)
-        except ValueError as exc:
-            self.volume = None
-            self._set_draft_error(str(exc))
+            values = self.session.values("delineation")
+        if selection is not None:
+            try:
+                volume = self.preview("resection_volume", self.volume_inputs(selection), values)
+            except ValueError as exc:
+                error = str(exc)
+        self.selection, self.volume = selection, volume
+        self._set_draft_error(error)
+        self._draw_selection()
         self._draw_volume()
 
     def _set_draft_error(self, message: str | None) -> None:
+        """Record what keeps the draft from being resected (None: nothing) and say it."""
         self.draft_error = message
         n = len(self.points)
-        info = f"{n} point{'s' if n != 1 else ''} · click on the tongue to add points"
-        if self.selection is not None:
+        if "delineation" in self.done():
+            info = "Delineation recorded; undo the steps back to it to change it."
+        elif self.selection is not None:
             info = (
                 f"{n} points · selected area {self.selection.area / MM**2:.0f} mm² · "
                 f"{len(self.selection.border)} border vertices"
             )
-        if "delineation" in self.done():
-            info = "Delineation recorded; undo the step to change it."
-        self.panel.delineation_info.content = info + (f"\n\n⚠ {message}" if message else "")
+        else:
+            info = f"{n} point{'s' if n != 1 else ''} · click around the tumour on the tongue"
+        if message and n >= 3:
+            info += f"\n\n⚠ {message}"
+        self.panel.delineation_info.content = info
         self._update_controls()
 
     def _points_mm(self) -> list[list[float]]:
         return (np.reshape(self.points, (-1, 3)) / MM).tolist()
 
-    def volume_inputs(self) -> dict:
-        """The draft inputs of the ``resection_volume`` step (mm)."""
+    def volume_inputs(self, selection=None) -> dict:
+        """The draft inputs of the ``resection_volume`` step (mm) for ``selection`` (default:
+        the shown one); drags of another selection's halfway ring are dropped."""
         p = self.panel
+        selection = self.selection if selection is None else selection
         offsets = self.halfway_offsets
-        if offsets is not None and (
-            self.selection is None or len(offsets) != len(self.selection.border)
-        ):
+        if offsets is not None and (selection is None or len(offsets) != len(selection.border)):
             offsets = self.halfway_offsets = None
         return {
             "apex_depth_mm": float(p.apex_depth_mm.value),

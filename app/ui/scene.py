@@ -127,8 +127,8 @@ def draw_attachments(
 ) -> tuple[viser.PointCloudHandle, viser.PointCloudHandle]:
     """Fixed jaw (blue) and hyoid (green) attachment nodes, (a, 3) and (b, 3) m."""
     return (
-        draw_points(scene, f"{root}/jaw", jaw, JAW, size_mm=1.2, visible=visible),
-        draw_points(scene, f"{root}/hyoid", hyoid, HYOID, size_mm=1.2, visible=visible),
+        draw_points(scene, f"{root}/jaw", jaw, JAW, size_mm=0.9, visible=visible),
+        draw_points(scene, f"{root}/hyoid", hyoid, HYOID, size_mm=0.9, visible=visible),
     )
 
 
