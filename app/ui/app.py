@@ -671,7 +671,7 @@ class TabView:
 
         p = self.panel
         distances = result.distances_mm()
-        p.chart.image = _png_pixels(travel_chart_png(distances))
+        p.chart.image = png_pixels(travel_chart_png(distances))
         p.chart.visible = True
         p.table.content = travel_table(distances)
 
@@ -975,7 +975,7 @@ def travel_table(distances: dict[str, dict[str, float]]) -> str:
     return "\n".join(["Travelled distance of the tongue tip, mm", "", head, rule, *rows])
 
 
-def _png_pixels(png: bytes) -> np.ndarray:
+def png_pixels(png: bytes) -> np.ndarray:
     """(H, W, 3) uint8 pixels of a PNG image."""
     from PIL import Image
 
