@@ -2,14 +2,17 @@
 
 Chosen by measurement on the 16 mm^3 tongue tangent (23,742 DOFs, 1.67 M non-zeros, 12.3 M
 in the factor; 2 cores shared with other jobs, so times vary 2x): SciPy's SuperLU needs
-6-8 s; Pardiso unsymmetric LU ~2.4 s; Pardiso symmetric (upper triangle) Bunch-Kaufman
-LDLᵀ 1.4-2.6 s and Cholesky 1.0-1.7 s, plus ~0.5 s for the symbolic analysis. So a
-symmetric matrix is factorised by Cholesky, falling back to LDLᵀ when a pivot is not
-positive (tangents away from equilibrium can be indefinite). The analysis depends only on
-the sparsity pattern, so a :class:`SparseFactor` keeps it and re-runs only the numeric
-factorisation while the pattern stays the same (every Newton iteration and time step of
-one mesh). Triangular solves (~0.1 s) run on one MKL thread (threads only added waiting on
-the shared cores: 3x slower end to end on the 141 mm^3 dynamics); factorisations use
+6-8 s; Pardiso double-precision unsymmetric LU ~2.4 s, symmetric Bunch-Kaufman LDLᵀ
+1.4-2.6 s, Cholesky 1.0-1.7 s; single-precision Cholesky 0.5-0.7 s with triangular solves
+of 0.03 s (0.14-0.26 s in double), plus ~0.5 s once for the symbolic analysis. So a
+symmetric matrix is factorised in single precision (Cholesky, LDLᵀ where a pivot is not
+positive: tangents away from equilibrium can be indefinite) and each solve is refined
+against the float64 matrix to a relative residual of 1e-10 (2-3 refinement steps at
+~0.04 s each); a double-precision factorisation is the fallback. The analysis depends only
+on the sparsity pattern, so a :class:`SparseFactor` keeps it and re-runs only the numeric
+factorisation while the pattern stays the same (every Newton iteration and time step of one
+mesh). Triangular solves run on one MKL thread (threads only added waiting on the shared
+cores: 3x slower end to end on the 141 mm^3 dynamics); factorisations use
 ``$GLOSSPLAN_SOLVER_THREADS`` threads (default: MKL's choice).
 
 Each :class:`SparseFactor` owns its own Pardiso handles (never pypardiso's module-level
@@ -77,23 +80,50 @@ class SingularMatrixError(ArithmeticError):
     """The matrix could not be factorised (singular or numerically indefinite)."""
 
 
-class _Handle:
-    """One Pardiso handle of one matrix type, with the pattern it last analysed."""
+def _single_precision_iparm(mtype: int) -> np.ndarray:
+    """Pardiso settings for a single-precision factorisation (iparm[27] = 1)."""
+    iparm = np.zeros(64, dtype=np.int32)
+    iparm[0] = 1  # settings given here
+    iparm[1] = 2  # METIS nested dissection
+    iparm[9] = 8  # pivot perturbation 1e-8 (indefinite modes)
+    iparm[20] = 1  # Bunch-Kaufman pivoting (indefinite modes)
+    iparm[27] = 1  # single precision
+    return iparm
 
-    def __init__(self, mtype: int) -> None:
+
+class _Handle:
+    """One Pardiso handle: one matrix type and precision, with the pattern it last analysed.
+
+    Single precision bypasses pypardiso's input check (which allows float64 only) and does
+    the same checks itself: square CSR with sorted indices and no empty rows.
+    """
+
+    def __init__(self, mtype: int, single: bool) -> None:
         self.mtype = mtype
+        self.single = single
         self.solver = _new_solver(mtype)
+        if single:
+            self.solver.iparm = _single_precision_iparm(mtype)
         self.pattern: tuple[np.ndarray, np.ndarray] | None = None
+        self.matrix: sp.csr_matrix | None = None
 
     def factorize(self, A: sp.csr_matrix) -> bool:
-        """Numeric factorisation (analysing first if the pattern is new); True if it did a
-        symbolic analysis."""
+        """Numeric factorisation of A (float64, sorted CSR), analysing first if the pattern is
+        new; True if it did a symbolic analysis."""
         s = self.solver
         same = self.pattern is not None and (
             np.array_equal(self.pattern[0], A.indptr) and np.array_equal(self.pattern[1], A.indices)
         )
-        s._check_A(A)
-        rhs = np.zeros((A.shape[0], 1))
+        if self.single:
+            if not np.diff(A.indptr).all():
+                raise ValueError("matrix has empty rows (singular)")
+            s.set_iparm(12, 0)
+            A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
+            rhs = np.zeros((A.shape[0], 1), dtype=np.float32)
+        else:
+            s._check_A(A)
+            rhs = np.zeros((A.shape[0], 1))
+        self.matrix = None
         if not same:
             self.pattern = None
             with _mkl_threads(1):
@@ -103,56 +133,57 @@ class _Handle:
         with _mkl_threads(factor_threads()):
             s.set_phase(22)
             s._call_pardiso(A, rhs)
+        self.matrix = A
         return not same
 
-    def solve(self, A: sp.csr_matrix, b: np.ndarray) -> np.ndarray:
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """Solve with the factor for b (n, k) float64; the result is float64."""
         s = self.solver
+        rhs = np.asfortranarray(b, dtype=np.float32 if self.single else np.float64)
         with _mkl_threads(1):  # triangular solves are memory-bound: threads only add waiting
             s.set_phase(33)
-            return s._call_pardiso(A, np.asfortranarray(b))
+            return s._call_pardiso(self.matrix, rhs).astype(np.float64)
 
     def release(self) -> None:
         if self.pattern is not None:
             self.solver.free_memory(everything=True)
         self.pattern = None
+        self.matrix = None
 
 
 class SparseFactor:
     """A factorisation of a square sparse matrix that can be refreshed with new values.
 
-    ``symmetric=True``: the matrix must be symmetric; Pardiso's Cholesky mode (real SPD) is
-    tried first and, when a pivot is not positive, the symmetric-indefinite (Bunch-Kaufman)
-    mode, both on the upper triangle; the mode that worked last is tried first next time.
-    ``symmetric=False``: the unsymmetric LU mode.
+    ``symmetric=True``: the matrix must be symmetric. Pardiso factorises the upper triangle
+    in single precision, by Cholesky and, when a pivot is not positive, by Bunch-Kaufman
+    LDLᵀ (then the next factorisation skips Cholesky once); :meth:`solve` refines the
+    single-precision solution against the float64 matrix until the residual is below
+    ``refine_rtol`` relative (a few cheap steps), and if refinement stalls the matrix is
+    refactorised in double precision. ``symmetric=False``: double-precision LU.
     """
 
-    def __init__(self, symmetric: bool = True) -> None:
+    def __init__(self, symmetric: bool = True, refine_rtol: float = 1e-10) -> None:
         self.symmetric = symmetric
-        self._handles: dict[int, _Handle] = {}
+        self.refine_rtol = refine_rtol
+        self._handles: dict[tuple[int, bool], _Handle] = {}
         self._active: _Handle | None = None
         self._spd_first = True
-        self._matrix: sp.csr_matrix | None = None
+        self._full: sp.csr_matrix | None = None
         self.factorizations = 0
         self.analyses = 0
         self.reusable = False
         """Solver bookkeeping: whether the current factorisation may be reused as is."""
 
-    def _handle(self, mtype: int) -> _Handle:
-        if mtype not in self._handles:
-            self._handles[mtype] = _Handle(mtype)
-        return self._handles[mtype]
+    @property
+    def ready(self) -> bool:
+        """Whether a factorisation is held (so :meth:`solve` works)."""
+        return self._active is not None
 
-    def _prepare(self, A: sp.spmatrix) -> sp.csr_matrix:
-        A = sp.csr_matrix(A)
-        if A.shape[0] != A.shape[1]:
-            raise ValueError(f"matrix must be square, got {A.shape}")
-        if self.symmetric:
-            A = sp.triu(A, format="csr")
-        A.sum_duplicates()
-        A.sort_indices()
-        if A.dtype != np.float64:
-            A = A.astype(np.float64)
-        return A
+    def _handle(self, mtype: int, single: bool) -> _Handle:
+        key = (mtype, single)
+        if key not in self._handles:
+            self._handles[key] = _Handle(mtype, single)
+        return self._handles[key]
 
     def factorize(self, A: sp.spmatrix, symmetric: bool | None = None) -> None:
         """Factorise A (square, CSR-convertible); reuses the symbolic analysis if A has the
@@ -161,22 +192,30 @@ class SparseFactor:
         if symmetric is not None and symmetric != self.symmetric:
             self.release()
             self.symmetric = symmetric
-        A = self._prepare(A)
-        self._matrix, self._active, self.reusable = None, None, False
+        A = sp.csr_matrix(A, dtype=np.float64)
+        if A.shape[0] != A.shape[1]:
+            raise ValueError(f"matrix must be square, got {A.shape}")
+        A.sum_duplicates()
+        A.sort_indices()
+        self._full, self._active, self.reusable = None, None, False
         if self.symmetric:
-            order = [SPD, SYMMETRIC_INDEFINITE] if self._spd_first else [SYMMETRIC_INDEFINITE]
+            upper = sp.triu(A, format="csr")
+            upper.sort_indices()
+            first = [(SPD, True)] if self._spd_first else []
+            modes = [*first, (SYMMETRIC_INDEFINITE, True), (SYMMETRIC_INDEFINITE, False)]
         else:
-            order = [UNSYMMETRIC]
+            upper, modes = A, [(UNSYMMETRIC, False)]
         error = None
-        for mtype in order:
-            handle = self._handle(mtype)
+        for mtype, single in modes:
+            handle = self._handle(mtype, single)
             try:
-                self.analyses += handle.factorize(A)
-            except pypardiso.pardiso_wrapper.PyPardisoError as exc:
+                self.analyses += handle.factorize(upper)
+            except (pypardiso.pardiso_wrapper.PyPardisoError, ValueError) as exc:
                 error = exc
                 continue
-            self._spd_first = mtype == SPD or not self.symmetric
-            self._matrix, self._active, self.reusable = A, handle, True
+            if self.symmetric:  # after a Cholesky failure, skip Cholesky once
+                self._spd_first = mtype == SPD or not first
+            self._full, self._active, self.reusable = A, handle, True
             self.factorizations += 1
             return
         self._spd_first = True
@@ -184,20 +223,44 @@ class SparseFactor:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """A^-1 b for b (n,) or (n, k), using the current factorisation."""
-        if self._matrix is None or self._active is None:
+        if self._active is None or self._full is None:
             raise RuntimeError("no factorisation: call factorize() first")
         b = np.asarray(b, dtype=np.float64)
-        x = self._active.solve(self._matrix, b.reshape(b.shape[0], -1))
+        rhs = b.reshape(b.shape[0], -1)
+        x = self._active.solve(rhs)
+        if self._active.single:
+            scale = np.linalg.norm(rhs, axis=0)
+            for _ in range(6):
+                r = rhs - self._full @ x
+                if np.all(np.linalg.norm(r, axis=0) <= self.refine_rtol * scale):
+                    break
+                x = x + self._active.solve(r)
+            else:
+                if np.any(np.linalg.norm(r, axis=0) > 1e-6 * scale):
+                    self._refactorize_double()
+                    x = self._active.solve(rhs)
         if not np.all(np.isfinite(x)):
             raise SingularMatrixError("the sparse solve produced non-finite values")
         return x.reshape(b.shape)
+
+    def _refactorize_double(self) -> None:
+        mtype = UNSYMMETRIC if not self.symmetric else SYMMETRIC_INDEFINITE
+        handle = self._handle(mtype, False)
+        upper = sp.triu(self._full, format="csr") if self.symmetric else self._full
+        upper.sort_indices()
+        try:
+            self.analyses += handle.factorize(upper)
+        except pypardiso.pardiso_wrapper.PyPardisoError as exc:
+            raise SingularMatrixError(f"Pardiso could not factorise the matrix: {exc}") from exc
+        self._active = handle
+        self.factorizations += 1
 
     def release(self) -> None:
         """Free Pardiso's memory; the factor cannot be used afterwards."""
         for handle in self._handles.values():
             handle.release()
         self._handles.clear()
-        self._matrix, self._active, self.reusable = None, None, False
+        self._full, self._active, self.reusable = None, None, False
 
     def __enter__(self) -> SparseFactor:
         return self
