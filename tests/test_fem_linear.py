@@ -1,0 +1,73 @@
+"""Pardiso factorisations: accuracy in every mode, pattern reuse, and concurrent threads."""
+
+import threading
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from sim.fem.linear import SingularMatrixError, SparseFactor
+
+
+def _laplacian(n, shift):
+    """A 3-D grid Laplacian plus ``shift`` I (indefinite for a shift below its spectrum)."""
+    d = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+    eye = sp.eye(n)
+    L = (
+        sp.kron(sp.kron(d, eye), eye)
+        + sp.kron(sp.kron(eye, d), eye)
+        + sp.kron(sp.kron(eye, eye), d)
+    )
+    return (L + shift * sp.eye(n**3)).tocsr()
+
+
+@pytest.mark.parametrize("shift", [1e-3, -0.5])
+def test_symmetric_solves_are_accurate_for_definite_and_indefinite_matrices(shift):
+    A = _laplacian(8, shift)
+    b = np.random.default_rng(0).standard_normal((A.shape[0], 2))
+    with SparseFactor(symmetric=True) as f:
+        f.factorize(A)
+        x = f.solve(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-8 * np.abs(b).max())
+
+
+def test_unsymmetric_solve_and_pattern_reuse():
+    A = _laplacian(6, 0.1) + sp.random(216, 216, density=0.01, random_state=1)
+    A = A + sp.diags(np.full(216, 3.0))
+    b = np.ones(216)
+    f = SparseFactor(symmetric=False)
+    f.factorize(A)
+    np.testing.assert_allclose(A @ f.solve(b), b, atol=1e-10)
+    f.factorize(2.0 * A)
+    np.testing.assert_allclose(2.0 * A @ f.solve(b), b, atol=1e-10)
+    assert f.analyses == 1 and f.factorizations == 2
+    f.release()
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_matrix_with_an_empty_row_is_reported_singular(symmetric):
+    # e.g. a free node that no element touches
+    A = sp.csr_matrix(np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+    with pytest.raises(SingularMatrixError):
+        SparseFactor(symmetric=symmetric).factorize(A)
+
+
+def test_concurrent_solves_in_threads_do_not_interfere():
+    mats = [_laplacian(9, s) for s in (0.01, 0.5, 2.0, -0.3)]
+    results = [None] * len(mats)
+    b = np.linspace(1.0, 2.0, mats[0].shape[0])
+
+    def work(i):
+        f = SparseFactor(symmetric=True)
+        for _ in range(3):
+            f.factorize(mats[i])
+            results[i] = f.solve(b)
+        f.release()
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(mats))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for A, x in zip(mats, results, strict=True):
+        np.testing.assert_allclose(A @ x, b, atol=1e-8)
