@@ -424,3 +424,30 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         "resection_volume",
     ]
     screenshot_when(page, lambda s: changed_fraction(resected, s) > 0.01, "the undo on screen")
+    # once more: the recorded volume becomes the draft again, with its handles and sliders
+    page.click(*wait_for(lambda: page.centre_of("Undo last step", "button"), "the Undo button"))
+    wait_for(lambda: "resection_volume" not in view.drawn or None, "the second undo")
+    wait_for(lambda: view.volume is not None or None, "the volume draft")
+    assert not view.panel.apex_depth_mm.disabled
+    np.testing.assert_allclose(view.panel.apex_depth_mm.value, vol.params.apex_depth / 1e-3 + 3)
+    assert view.scene.get_handle_by_name("/plan/handles/apex") is not None
+
+    # muscle directions: one cylinder per element muscle, coloured per group, toggled per group
+    before = page.screenshot()[0]
+    page.click(
+        *wait_for(
+            lambda: page.centre_of("Muscle directions", "input[type=checkbox]"),
+            "the muscle checkbox",
+        )
+    )
+    wait_for(lambda: view.muscles or None, "the muscle glyphs")
+    screenshot_when(page, lambda s: changed_fraction(before, s) > 0.02, "the muscles on screen")
+    from sim.muscles.elements import element_muscles
+    from sim.muscles.model import builtin_field
+
+    voxel = view.session.value("preop").voxel
+    entries = element_muscles(voxel, builtin_field())
+    assert sum(len(h.batched_positions) for h in view.muscles.values()) == len(entries)
+    view.panel.muscle_groups["TRANS"].value = False
+    wait_for(lambda: not view.muscles["TRANS_L"].visible or None, "TRANS hidden")
+    assert not view.muscles["TRANS_R"].visible and view.muscles["GGP_L"].visible
