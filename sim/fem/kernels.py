@@ -389,7 +389,7 @@ def tangent_kernel(
             gb = h.grads[e, q, b]
             for j in range(3):
                 dP = (s * w) * mr_stress_derivative(st, j, gb, m)
-                for a in range(8):
+                for a in range(b + 1):  # blocks a <= b; the tangent is symmetric
                     col = dP * h.grads[e, q, a]
                     for i in range(3):
                         Ke[3 * a + i, 3 * b + j] += col[i] + (wJ * p) * (
@@ -404,20 +404,24 @@ def tangent_kernel(
                 gb = h.grads[e, q, b]
                 for j in range(3):
                     dP = w * fibre_stress_derivative(fp, j, gb)
-                    for a in range(8):
+                    for a in range(b + 1):
                         col = dP * h.grads[e, q, a]
                         for i in range(3):
                             Ke[3 * a + i, 3 * b + j] += col[i]
     kv = s * m.kappa / h.vol0[e]
-    for a in range(8):
-        for b in range(8):
+    for b in range(8):
+        for a in range(b + 1):
             pos = h.base[e, a, b]
-            if pos >= 0:
-                st_ = h.stride[e, a]
-                for i in range(3):
-                    for j in range(3):
-                        val = Ke[3 * a + i, 3 * b + j] + kv * bv[a, i] * bv[b, j]
+            pos_t = h.base[e, b, a]
+            st_ = h.stride[e, a]
+            st_t = h.stride[e, b]
+            for i in range(3):
+                for j in range(3):
+                    val = Ke[3 * a + i, 3 * b + j] + kv * bv[a, i] * bv[b, j]
+                    if pos >= 0:
                         wp.atomic_add(k_out, pos + st_ * i + j, val)
+                    if a != b and pos_t >= 0:
+                        wp.atomic_add(k_out, pos_t + st_t * j + i, val)
 
 
 @wp.kernel(enable_backward=False)
