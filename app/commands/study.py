@@ -76,11 +76,71 @@ def _run_element_size(args) -> int:
     return 0
 
 
+def _add_reference_comparison(p) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--element-volume",
+        type=float,
+        default=16.0,
+        metavar="MM3",
+        help="element volume of the voxel model in mm^3 (default 16)",
+    )
+    p.add_argument(
+        "--groups", metavar="NAMES", help="comma-separated muscle groups (default: all 11)"
+    )
+    p.add_argument("--no-gravity", action="store_true", help="switch gravity off")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_reference_comparison(args) -> int:
+    from sim.reference import GROUPS
+    from sim.studies.reference_comparison import reference_comparison, write_outputs
+
+    if not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    groups = GROUPS
+    if args.groups is not None:
+        groups = tuple(s.strip() for s in args.groups.split(",") if s.strip())
+        unknown = [g for g in groups if g not in GROUPS]
+        if unknown or not groups:
+            raise ValueError(
+                f"--groups: unknown group(s) {unknown or args.groups!r}; use {', '.join(GROUPS)}"
+            )
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    log = None if args.json else (lambda g: print(f"  comparing {g}", flush=True))
+    study = reference_comparison(
+        groups, args.element_volume * 1e-9, gravity=not args.no_gravity, progress=log
+    )
+    write_outputs(study, out)
+    summary = study.to_json()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"Reference comparison ({args.element_volume:g} mm^3 voxel model) -> {out}")
+    for g in summary["groups"]:
+        print(
+            f"  {g['group']:6s} ref {g['reference_excitation']:4.0%} "
+            f"moves {g['reference_displacement_mm']:6.2f} mm; voxel residual "
+            f"{g['residual_mm']:6.2f} mm ({g['status']})"
+        )
+    for g, why in summary["failed"].items():
+        print(f"  {g:6s} not compared: {why}")
+    return 0
+
+
 STUDIES = {
     "element-size": (
         "tip displacement of each muscle group at 16, 39 and 141 mm^3 (paper Figure 8)",
         _add_element_size,
         _run_element_size,
+    ),
+    "reference-comparison": (
+        "each muscle of the voxel model against the reference string-muscle model by inverse "
+        "simulation (paper Figure 7)",
+        _add_reference_comparison,
+        _run_reference_comparison,
     ),
 }
 """name -> (help, add_arguments, run)."""

@@ -43,6 +43,16 @@ from sim.inverse.tracking import (
 )
 
 
+def trial_newton_options():
+    """Newton settings for the forward solves of an inverse simulation: they start from a
+    nearby equilibrium, so a solve that needs more than one halving of the load step is
+    given up early (the inverse step is then shortened) instead of ramping down to 1/256 of
+    the load, which can take hundreds of Newton iterations on the way to a failure."""
+    from sim.fem.static import NewtonOptions
+
+    return NewtonOptions(max_iterations=20, min_load_step=0.5)
+
+
 def control_matrix(bundle_names: Sequence[str], controls: Sequence[str]) -> np.ndarray:
     """(B, m) 0/1: which bundles each control drives. Raises :class:`InverseError` for an
     unknown name, a repeated name, or two controls that share a bundle."""
@@ -84,6 +94,8 @@ class TongueTracking:
 
     ``start``: positions (N, 3) to start the first forward solve from (e.g. the passive
     equilibrium; default: rest). ``gravity``: as in :func:`sim.muscles.model.simulate_static`.
+    ``newton``: :class:`sim.fem.static.NewtonOptions` of the forward solves (default
+    :func:`trial_newton_options`).
     """
 
     model: object
@@ -91,12 +103,15 @@ class TongueTracking:
     controls: tuple[str, ...]
     gravity: bool = True
     start: np.ndarray | None = None
+    newton: object = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "controls", tuple(self.controls))
         C = control_matrix(self.model.bundle_names, self.controls)
         C.setflags(write=False)
         object.__setattr__(self, "_C", C)
+        if self.newton is None:
+            object.__setattr__(self, "newton", trial_newton_options())
 
     @property
     def control_matrix(self) -> np.ndarray:
@@ -118,7 +133,9 @@ class TongueTracking:
         u = self.bundle_excitation(a)
         excitations = dict(zip(self.model.bundle_names, u.tolist(), strict=True))
         try:
-            return simulate_static(self.model, excitations, gravity=self.gravity, start=start)
+            return simulate_static(
+                self.model, excitations, gravity=self.gravity, start=start, options=self.newton
+            )
         except MuscleSolveError as exc:
             raise ForwardSolveError(str(exc)) from exc
 

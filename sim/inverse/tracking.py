@@ -21,7 +21,9 @@ Levenberg-Marquardt parameter). The candidate is solved forward; it is accepted 
 and mu shrinks or grows with the ratio of actual to predicted decrease. Iterations stop when
 every tracked point is within the tolerance (reached), when the linearised program predicts no
 further decrease or accepted steps stop improving (stagnation: the target is out of reach and
-the result is the closest reachable configuration), or at the iteration limit.
+the result is the closest reachable configuration), when the forward model has no
+equilibrium even a small step further (the edge of its stable range), or at the iteration
+limit.
 """
 
 from __future__ import annotations
@@ -72,7 +74,10 @@ class InverseOptions:
     ``regularization``: w, per unit excitation squared, relative to a tracking error of
     ``length_scale`` (m). ``max_iterations``: forward solves after the first.
     ``min_relative_decrease``: an accepted step that lowers phi by less than this fraction
-    counts as stagnant; two in a row stop the iteration."""
+    counts as stagnant; two in a row stop the iteration. ``min_failed_step``: when the
+    forward model finds no equilibrium for a trial that changes no excitation by more than
+    this, the current excitations are at the edge of the model's stable range and the
+    iteration stops there (status ``"unstable beyond"``)."""
 
     tolerance: float = 1e-4
     regularization: float = 1e-3
@@ -80,9 +85,10 @@ class InverseOptions:
     max_iterations: int = 30
     min_relative_decrease: float = 1e-3
     initial_damping: float = 1e-3
+    min_failed_step: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("tolerance", "length_scale", "initial_damping"):
+        for name in ("tolerance", "length_scale", "initial_damping", "min_failed_step"):
             if not getattr(self, name) > 0:
                 raise InverseError(f"inverse option {name} must be positive")
         if not self.regularization >= 0:
@@ -98,9 +104,11 @@ class InverseResult:
     ``excitations``: control name -> value in [0, 1]. ``positions``: (P, 3) tracked points at
     the final equilibrium; ``target``: (P, 3). ``residual``: the largest distance of a tracked
     point from its target, m. ``reachable``: ``residual <= tolerance``. ``status``:
-    ``"reached"``, ``"unreachable"`` (stagnated: the closest reachable configuration found) or
-    ``"iteration limit"``. ``iterations``: forward solves after the first; ``seconds``: wall
-    time. ``state``: the forward model's final state (for display), not serialised.
+    ``"reached"``, ``"unreachable"`` (stagnated: the closest reachable configuration found),
+    ``"unstable beyond"`` (the forward model has no equilibrium just past the result, which is
+    the closest stable configuration found) or ``"iteration limit"``. ``iterations``: forward
+    solves after the first; ``seconds``: wall time. ``state``: the forward model's final
+    state (for display), not serialised.
     """
 
     excitations: dict[str, float]
@@ -208,6 +216,9 @@ def solve_inverse(
         try:
             trial = model.respond(candidate, response.state)
         except ForwardSolveError:
+            if np.max(np.abs(candidate - a)) <= o.min_failed_step:
+                status = "unstable beyond"
+                break
             mu *= 10.0
             continue
         trial_phi = _objective(trial.positions, target, candidate, o)
