@@ -15,28 +15,34 @@ from collections.abc import Mapping
 import numpy as np
 
 
+def _figure(**kwargs):
+    """A matplotlib Figure on the Agg canvas, without pyplot's global state, so reports can
+    be drawn from several worker threads at once."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def _png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     return buf.getvalue()
 
 
 def travel_chart_png(maneuvers: Mapping[str, Mapping[str, float]]) -> bytes:
     """Grouped bar chart of the tip's travelled distance (mm) per maneuver and model variant
     (the paper's Figure 10)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
 
     names = list(maneuvers)
     variants = list(next(iter(maneuvers.values()))) if names else []
-    fig, ax = plt.subplots(figsize=(9, 4.2))
+    fig = _figure(figsize=(9, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(len(variants), 1)
-    cmap = plt.get_cmap("viridis")
+    cmap = colormaps["viridis"]
     for k, variant in enumerate(variants):
         values = [maneuvers[m].get(variant, np.nan) for m in names]
         colour = "0.25" if variant == "preop" else cmap(k / max(len(variants) - 1, 1))
@@ -58,13 +64,9 @@ def travel_chart_png(maneuvers: Mapping[str, Mapping[str, float]]) -> bytes:
 def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> bytes:
     """Side-by-side renderings of surfaces: ``views`` maps a title to (vertices mm (V, 3),
     faces (F, 3), optional per-face bool mask drawn grey, e.g. fibrosis or resection)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    fig = plt.figure(figsize=(4.5 * len(views), 4.5))
+    fig = _figure(figsize=(4.5 * len(views), 4.5))
     for i, (title, (v, f, grey)) in enumerate(views.items()):
         ax = fig.add_subplot(1, len(views), i + 1, projection="3d")
         tri = v[f]

@@ -53,3 +53,13 @@ def test_html_is_self_contained():
         assert word in page
     for png in images.values():
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_charts_can_be_drawn_from_several_threads_at_once():
+    from concurrent.futures import ThreadPoolExecutor
+
+    maneuvers = _results()["maneuvers"]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        pngs = list(pool.map(lambda _: travel_chart_png(maneuvers), range(8)))
+    assert all(p[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    assert len({len(p) for p in pngs}) == 1  # identical drawings
