@@ -220,6 +220,7 @@ def results_of(
         "variants": man_json["variants"],
         "inverse": man_json["patterns"],
         "travel": man_json["travel"],
+        "paper_comparison": paper_comparison(man_json["maneuvers"]),
     }
 
 
@@ -290,7 +291,7 @@ def meshes_of(values: Mapping[str, Any], fibrosis_variants: list[dict]) -> dict:
 def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
     """The self-contained report page (:func:`app.report.render_html`) with the shape pictures
     and the Figure-10 chart."""
-    from app.report import render_html, shapes_png, travel_chart_png
+    from app.report import findings_html, render_html, shapes_png, travel_chart_png
 
     variants = dict((s["step"], s["inputs"]) for s in results["plan"])["maneuvers"][
         "fibrosis_variants"
@@ -303,7 +304,9 @@ def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
             travel_chart_png(results["maneuvers"])
         ),
     }
-    return render_html(results, images)
+    page = render_html(results, images)
+    findings = findings_html(results["paper_comparison"]["findings"])
+    return page.replace("</body>", findings + "</body>")
 
 
 def write_outputs(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]:
@@ -356,3 +359,114 @@ def session_report(session) -> tuple[dict, str]:
     steps = tuple((s["step"], s["inputs"]) for s in plan["steps"])
     results = results_of(f"session {session.id}", steps, values, stages)
     return results, report_html(results, values)
+
+
+PATIENT_LOSS_PERCENT = 30.0
+"""The paper's patient lost about 30 % of the left and the downward protrusion."""
+
+
+def _variant_key(name: str) -> tuple[float, float] | None:
+    """(extent mm, factor) of a fibrosis variant name such as ``7mm_x6``; None otherwise."""
+    if "mm_x" not in name:
+        return None
+    extent, factor = name.split("mm_x")
+    return float(extent), float(factor)
+
+
+def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]]) -> dict:
+    """Which of the paper's qualitative findings (Patient case, Figure 10) the travelled
+    distances (maneuver -> variant -> mm) reproduce, with the numbers: ``loss_percent``
+    (maneuver -> variant -> % lost against the pre-op model) and ``findings`` (a list of
+    ``{finding, reproduced, numbers}``)."""
+    man = {m: dict(row) for m, row in distances_mm.items()}
+    fib = sorted({k for row in man.values() for v in row if (k := _variant_key(v))})
+    name = {k: f"{k[0]:g}mm_x{k[1]:g}" for k in fib}
+    loss = {
+        m: {v: 100.0 * (1.0 - d / row["preop"]) for v, d in row.items() if v != "preop"}
+        for m, row in man.items()
+        if row.get("preop", 0) > 0
+    }
+    findings = []
+    stiff = [
+        (m, name[a], name[b])
+        for m in man
+        for a in fib
+        for b in fib
+        if a[0] == b[0]
+        and b[1] > a[1]
+        and not any(a[1] < c[1] < b[1] and c[0] == a[0] for c in fib)
+    ]
+    wider = [
+        (m, name[a], name[b]) for m in man for a in fib for b in fib if a[1] == b[1] and b[0] > a[0]
+    ]
+    for label, pairs in (("stiffness", stiff), ("extent", wider)):
+        broken = [
+            f"{m}: {a} {man[m][a]:.2f} < {b} {man[m][b]:.2f} mm"
+            for m, a, b in pairs
+            if man[m][b] > man[m][a] + 1e-6
+        ]
+        findings.append(
+            {
+                "finding": f"motion declines as the fibrosis {label} grows",
+                "reproduced": bool(pairs) and not broken,
+                "numbers": f"{len(pairs) - len(broken)} of {len(pairs)} pairs decline"
+                + (f"; exceptions: {'; '.join(broken)}" if broken else ""),
+            }
+        )
+    if fib and loss:
+        mean_loss = {m: float(np.mean([row[name[k]] for k in fib])) for m, row in loss.items()}
+        ranked = sorted(mean_loss, key=mean_loss.get, reverse=True)
+        findings.append(
+            {
+                "finding": "the left (contralateral) and downward protrusion are the most affected",
+                "reproduced": set(ranked[:2]) == {"left", "down"},
+                "numbers": "mean loss over the fibrosis variants: "
+                + ", ".join(f"{m} {mean_loss[m]:.0f}%" for m in ranked),
+            }
+        )
+    if "left" in man and "right" in man and "postop" in man["left"]:
+        lr = {v: man["left"][v] - man["right"][v] for v in man["left"] if v in man["right"]}
+        findings.append(
+            {
+                "finding": "without fibrosis the post-op tongue moves less far to the resected "
+                "(right) side than to the left",
+                "reproduced": lr["postop"] > 0,
+                "numbers": f"post-op left {man['left']['postop']:.2f} mm, right "
+                f"{man['right']['postop']:.2f} mm (pre-op left - right "
+                f"{lr.get('preop', 0):+.2f} mm)",
+            }
+        )
+        reversed_ = [name[k] for k in fib if lr[name[k]] < 0]
+        findings.append(
+            {
+                "finding": "fibrosis reverses that asymmetry (left becomes the shorter side)",
+                "reproduced": bool(fib) and len(reversed_) == len(fib),
+                "numbers": f"left - right < 0 in {len(reversed_)} of {len(fib)} fibrosis variants: "
+                + ", ".join(f"{name[k]} {lr[name[k]]:+.2f} mm" for k in fib),
+            }
+        )
+    if fib and "left" in loss and "down" in loss:
+        closest = min(
+            (name[k] for k in fib),
+            key=lambda v: (
+                abs(loss["left"][v] - PATIENT_LOSS_PERCENT)
+                + abs(loss["down"][v] - PATIENT_LOSS_PERCENT)
+            ),
+        )
+        spread = {
+            m: (min(loss[m][name[k]] for k in fib), max(loss[m][name[k]] for k in fib))
+            for m in ("left", "down")
+        }
+        findings.append(
+            {
+                "finding": f"the patient lost about {PATIENT_LOSS_PERCENT:.0f}% of the left and "
+                "downward protrusion",
+                "reproduced": abs(loss["left"][closest] - PATIENT_LOSS_PERCENT) <= 10
+                and abs(loss["down"][closest] - PATIENT_LOSS_PERCENT) <= 10,
+                "numbers": f"closest variant {closest}: left {loss['left'][closest]:.0f}%, down "
+                f"{loss['down'][closest]:.0f}%; over the variants: left "
+                f"{spread['left'][0]:.0f} to {spread['left'][1]:.0f}%, down "
+                f"{spread['down'][0]:.0f} to {spread['down'][1]:.0f}%",
+            }
+        )
+    return {"loss_percent": loss, "findings": findings}

@@ -168,3 +168,14 @@ method after Voskuilen et al. 2019.</p>
 <pre>{plan_json}</pre>
 </body></html>
 """
+
+
+def findings_html(findings: list[Mapping]) -> str:
+    """A section comparing the prediction with the paper's findings: ``findings`` is a list of
+    ``{finding, reproduced (bool), numbers}`` (``paper_comparison`` in results.json)."""
+    rows = [[f["finding"], "yes" if f["reproduced"] else "no", f["numbers"]] for f in findings]
+    return (
+        "<h2>Compared with the paper's patient case</h2>\n"
+        + _table(rows, ["finding (Voskuilen et al. 2019)", "reproduced", "numbers"])
+        + "\n"
+    )

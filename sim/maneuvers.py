@@ -270,7 +270,10 @@ def activation_patterns(
     for i, m in enumerate(maneuvers):
         progress(i / len(maneuvers), f"inverse simulation: {m.name}")
         target = tip0 + m.displacement
-        res = tongue_inverse(preop, target[None], start=x0, options=inverse_options)
+        initial = _mirrored_start(m, maneuvers[:i], out, preop.bundle_names)
+        res = tongue_inverse(
+            preop, target[None], start=x0, initial=initial, options=inverse_options
+        )
         out.append(
             ActivationPattern(
                 maneuver=m.name,
@@ -287,6 +290,28 @@ def activation_patterns(
         )
     progress(1.0, "inverse simulation done")
     return tuple(out)
+
+
+def _mirrored_start(
+    maneuver: Maneuver,
+    solved: Sequence[Maneuver],
+    patterns: Sequence[ActivationPattern],
+    bundles: Sequence[str],
+) -> dict[str, float] | None:
+    """Starting excitations for an inverse solve: the mirror image (left and right bundles
+    swapped) of an already solved maneuver whose displacement is this one's mirrored about
+    the mid-sagittal plane y = 0 (the tongue is symmetric), else None (start from zero)."""
+    mirror = maneuver.displacement * np.array([1.0, -1.0, 1.0])
+    for m, p in zip(solved, patterns, strict=True):
+        if np.allclose(m.displacement, mirror, rtol=0, atol=1e-9):
+            swap = {"_L": "_R", "_R": "_L"}
+            out = {}
+            for name, value in p.excitations.items():
+                twin = name[:-2] + swap[name[-2:]] if name[-2:] in swap else name
+                if twin in bundles:
+                    out[twin] = value
+            return out
+    return None
 
 
 def tip_travel(

@@ -230,3 +230,30 @@ def test_evaluate_writes_report_csv_and_meshes(evaluated):
         "fibrosis_14mm",
     ):
         assert (out / "meshes" / f"{name}.stl").stat().st_size > 0, name
+
+
+def test_paper_comparison_on_known_numbers():
+    from app.evaluate import paper_comparison
+
+    d = {
+        "left": {"preop": 10.0, "postop": 9.5, "7mm_x6": 7.0, "7mm_x12": 6.0, "14mm_x6": 6.5},
+        "right": {"preop": 10.0, "postop": 9.0, "7mm_x6": 8.0, "7mm_x12": 8.5, "14mm_x6": 7.5},
+        "down": {"preop": 10.0, "postop": 10.0, "7mm_x6": 7.0, "7mm_x12": 6.5, "14mm_x6": 6.0},
+        "up": {"preop": 10.0, "postop": 10.0, "7mm_x6": 9.9, "7mm_x12": 9.8, "14mm_x6": 9.0},
+    }
+    c = paper_comparison(d)
+    np.testing.assert_allclose(c["loss_percent"]["left"]["7mm_x6"], 30.0)
+    np.testing.assert_allclose(c["loss_percent"]["right"]["7mm_x12"], 15.0)
+    by_text = {f["finding"]: f for f in c["findings"]}
+    assert len(by_text) == 6
+    stiffness = by_text["motion declines as the fibrosis stiffness grows"]
+    assert not stiffness["reproduced"] and "3 of 4 pairs" in stiffness["numbers"]
+    assert "right: 7mm_x6 8.00 < 7mm_x12 8.50" in stiffness["numbers"]
+    assert by_text["motion declines as the fibrosis extent grows"]["reproduced"]
+    most = [f for f in c["findings"] if "most affected" in f["finding"]][0]
+    assert most["reproduced"] and most["numbers"].index("left") < most["numbers"].index("right")
+    assert all(f["reproduced"] for f in c["findings"] if "asymmetry" in f["finding"])
+    patient = [f for f in c["findings"] if "patient" in f["finding"]][0]
+    assert (
+        patient["reproduced"] and "closest variant 7mm_x6: left 30%, down 30%" in patient["numbers"]
+    )
