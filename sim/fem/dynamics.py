@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
-from sim.fem.equilibrium import EquilibriumSystem
+from sim.fem.equilibrium import EquilibriumSystem, force_norm
 from sim.fem.linear import SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
@@ -126,7 +126,7 @@ def simulate(
     dt, alpha, beta = opts.dt, model.rayleigh_alpha, model.rayleigh_beta
     mass = model.node_mass[:, None]
     mass_diag = sp.diags(np.repeat(model.node_mass, 3) * (1.0 / dt**2 + alpha / dt))
-    f_ref = float(np.linalg.norm(np.where(free, model.gravity_forces(), 0.0)))
+    f_ref = force_norm(np.where(free, model.gravity_forces(), 0.0))
     factor = SparseFactor(symmetric=True)
     edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
@@ -180,7 +180,7 @@ def simulate(
 
             y = x.copy()
             r, _ = residual(y)
-            rn = float(np.linalg.norm(r))
+            rn = force_norm(r)
             tol = max(opts.rtol * rn, opts.ftol * f_ref) + opts.atol
             # reuse the previous steps' factor only while that has been paying off
             if step_index < chord_retry_at:
@@ -203,11 +203,9 @@ def simulate(
                     if carried:  # the carried factor stalled: skip it for a few steps
                         carried, chord_retry_at = False, step_index + opts.chord_retry_steps
                     r, _ = residual(y)
-                    rn = float(np.linalg.norm(r))
-                dx = -factor.solve(r.reshape(-1)).reshape(-1, 3)
-                step = line_search(
-                    residual, y, dx, r, lambda g: float(np.linalg.norm(g)), opts.line_search_steps
-                )
+                    rn = force_norm(r)
+                dx = -factor.solve(r.reshape(-1), rtol=1e-8).reshape(-1, 3)
+                step = line_search(residual, y, dx, r, force_norm, opts.line_search_steps)
                 if step is None:
                     if fresh:
                         raise DynamicSolveError(

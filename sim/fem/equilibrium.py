@@ -17,6 +17,17 @@ from sim.fem.linear import is_symmetric
 from sim.fem.loads import Loads
 
 
+def inner(a: np.ndarray, b: np.ndarray) -> float:
+    """Σ a·b over all entries, without BLAS (whose threads only wait on busy shared cores:
+    a 24k-entry dot took 20 ms there)."""
+    return float(np.einsum("i,i->", np.ravel(a), np.ravel(b)))
+
+
+def force_norm(r: np.ndarray) -> float:
+    """2-norm of a force array (N, 3) or (3N,), N."""
+    return float(np.sqrt(inner(r, r)))
+
+
 class EquilibriumSystem:
     """The static equations of one model under one set of loads, on one Warp device."""
 
@@ -62,4 +73,4 @@ class EquilibriumSystem:
         return (K - dK).tocsr(), is_symmetric(dK)
 
     def norm(self, r: np.ndarray) -> float:
-        return float(np.linalg.norm(r))
+        return force_norm(r)

@@ -221,22 +221,25 @@ class SparseFactor:
         self._spd_first = True
         raise SingularMatrixError(f"Pardiso could not factorise the matrix: {error}") from error
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """A^-1 b for b (n,) or (n, k), using the current factorisation."""
+    def solve(self, b: np.ndarray, rtol: float | None = None) -> np.ndarray:
+        """A^-1 b for b (n,) or (n, k), using the current factorisation; a single-precision
+        factor is refined to relative residual ``rtol`` (default ``refine_rtol``; Newton
+        directions need far less than sensitivities)."""
         if self._active is None or self._full is None:
             raise RuntimeError("no factorisation: call factorize() first")
+        rtol = self.refine_rtol if rtol is None else rtol
         b = np.asarray(b, dtype=np.float64)
         rhs = b.reshape(b.shape[0], -1)
         x = self._active.solve(rhs)
         if self._active.single:
-            scale = np.linalg.norm(rhs, axis=0)
+            scale = _column_norms(rhs)
             for _ in range(6):
                 r = rhs - self._full @ x
-                if np.all(np.linalg.norm(r, axis=0) <= self.refine_rtol * scale):
+                if np.all(_column_norms(r) <= rtol * scale):
                     break
                 x = x + self._active.solve(r)
             else:
-                if np.any(np.linalg.norm(r, axis=0) > 1e-6 * scale):
+                if np.any(_column_norms(r) > 1e-6 * scale):
                     self._refactorize_double()
                     x = self._active.solve(rhs)
         if not np.all(np.isfinite(x)):
@@ -273,6 +276,11 @@ class SparseFactor:
             self.release()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
+
+
+def _column_norms(a: np.ndarray) -> np.ndarray:
+    """2-norms of the columns of a (n, k), without BLAS threads."""
+    return np.sqrt(np.einsum("ij,ij->j", a, a))
 
 
 def is_symmetric(A: sp.spmatrix, rtol: float = 1e-10) -> bool:

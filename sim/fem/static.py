@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.fem.assembly import Evaluator
-from sim.fem.equilibrium import EquilibriumSystem
+from sim.fem.equilibrium import EquilibriumSystem, force_norm, inner
 from sim.fem.linear import SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
@@ -119,7 +119,7 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     to |s(α)| <= η |s(0)| by Illinois bracketing, starting at α = 1; α is halved towards
     the last admissible point where an element inverts. Returns (α, R, ‖R‖), or None when
     dx is not a descent direction."""
-    s0 = float(np.vdot(dx, r0))
+    s0 = inner(dx, r0)
     if not s0 < 0.0:
         return None
     lo, s_lo = 0.0, s0
@@ -131,7 +131,7 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
             hi, s_hi = alpha, None
             alpha = 0.5 * (lo + alpha)
             continue
-        s = float(np.vdot(dx, r))
+        s = inner(dx, r)
         if best is None or abs(s) < best[3]:
             best = (alpha, r, norm(r), abs(s))
         if abs(s) <= eta * abs(s0):
@@ -185,7 +185,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
             except SingularMatrixError:
                 return x, False, it
             fresh = True
-        dx = -factor.solve(r.reshape(-1)).reshape(-1, 3)
+        dx = -factor.solve(r.reshape(-1), rtol=1e-8).reshape(-1, 3)  # a Newton direction
         step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
         progress = step is not None
         if not progress:
@@ -227,7 +227,7 @@ def solve_static(
     r_full, valid, _ = system.residual(x, 1.0)
     if not valid:
         raise StaticSolveError("the initial positions have inverted elements", 0.0, ())
-    scale = max(system.norm(r_full), float(np.linalg.norm(system.gravity[system.free.all(1)])))
+    scale = max(system.norm(r_full), force_norm(system.gravity[system.free.all(1)]))
     tol = opts.rtol * scale + opts.atol
     norms: list[float] = []
     steps: list[float] = []
