@@ -110,7 +110,7 @@ class NewtonOptions:
     max_iterations: int = 25
     min_load_step: float = 1.0 / 256.0
     line_search_steps: int = 8
-    reuse_ratio: float = 0.1
+    reuse_ratio: float = 0.6
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -194,7 +194,10 @@ def newton(system, x, lam, tol, factor, opts, norms):
                 return x, False, it
             continue
         alpha, r_new, rn_new = step
-        factor.reusable = alpha == 1.0 and rn_new <= opts.reuse_ratio * rn
+        # chord steps while they pay; fresh tangents (quadratic convergence) past half budget
+        factor.reusable = (
+            alpha == 1.0 and rn_new <= opts.reuse_ratio * rn and it < opts.max_iterations // 2
+        )
         fresh = False
         x, r, rn = x + alpha * dx, r_new, rn_new
         norms.append(rn)
