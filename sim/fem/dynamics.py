@@ -66,9 +66,7 @@ class DynamicsOptions:
     carried into the next step's equations, so errors do not accumulate);
     ``max_iterations`` per step; ``reuse_ratio``: keep the factorisation while each
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
-    least this often (None: only when needed); ``chord_retry_steps``: after an old
-    factorisation failed to carry a step, refactorise at each step start for this many steps
-    before trying to reuse one again."""
+    least this often (None: only when needed)."""
 
     dt: float = 0.01
     rtol: float = 1e-3
@@ -77,7 +75,6 @@ class DynamicsOptions:
     max_iterations: int = 20
     reuse_ratio: float = 0.5
     refresh_steps: int | None = 25
-    chord_retry_steps: int = 4
     line_search_steps: int = 6
 
     def __post_init__(self) -> None:
@@ -130,7 +127,6 @@ def simulate(
     factor = SparseFactor(symmetric=True)
     edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
-    step_index, chord_retry_at = 0, 0
     t = float(t0)
     end = None if duration is None else t0 + float(duration)
     try:
@@ -182,10 +178,6 @@ def simulate(
             r, _ = residual(y)
             rn = force_norm(r)
             tol = max(opts.rtol * rn, opts.ftol * f_ref) + opts.atol
-            # reuse the previous steps' factor only while that has been paying off
-            if step_index < chord_retry_at:
-                factor.reusable = False
-            carried = factor.reusable
             fresh, its = False, 0
             while rn > tol:
                 if its >= opts.max_iterations:
@@ -200,11 +192,9 @@ def simulate(
                     except SingularMatrixError as exc:
                         raise DynamicSolveError(f"step to t={t1:.4g} s: {exc}") from exc
                     age, fresh = 0, True
-                    if carried:  # the carried factor stalled: skip it for a few steps
-                        carried, chord_retry_at = False, step_index + opts.chord_retry_steps
                     r, _ = residual(y)
                     rn = force_norm(r)
-                dx = -factor.solve(r.reshape(-1), rtol=1e-8).reshape(-1, 3)
+                dx = -factor.solve(r.reshape(-1), rtol=1e-4).reshape(-1, 3)  # chord: inexact anyway
                 step = line_search(residual, y, dx, r, force_norm, opts.line_search_steps)
                 if step is None:
                     if fresh:
@@ -220,7 +210,6 @@ def simulate(
                 y, rn = y + a * dx, rn_new
             factor.reusable = True
             age += 1
-            step_index += 1
             v = np.where(free, (y - x_start) / dt, 0.0)
             x, t = y, t1
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
