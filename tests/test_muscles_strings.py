@@ -98,14 +98,23 @@ def test_voxel_styloglossus_points_follow_the_voxel_mesh():
     bs = model.strings
     sty = [model.bundle_names.index(n) for n in ("STY_L", "STY_R")]
     assert set(np.unique(bs.strings.bundle)) == set(sty)
-    # at rest the embedded points sit at the reference fibre nodes (affine embedding)
-    np.testing.assert_allclose(bs.positions(model.mesh.nodes), bs.strings.points, atol=1e-12)
+    # at rest the embedded points sit at the reference fibre nodes (affine embedding); a node
+    # outside the voxel mesh is attached to the nearest point of its nearest element
+    rest = bs.positions(model.mesh.nodes)
+    assert bs.weights.min() >= 0.0
+    moved_in = np.linalg.norm(rest - bs.strings.points, axis=1)
+    inside = moved_in < 1e-12
+    assert inside.sum() > 0.6 * len(inside)
+    assert moved_in.max() < model.voxel.spacing * np.sqrt(3)
+    # the moved points lie on an element (re-embedding needs no extrapolation)
+    assert model.voxel.embed(rest[~bs.strings.fixed]).weights.min() > -1e-9
     # a rigid translation moves the tissue points and leaves the styloid points
     moved = bs.positions(model.mesh.nodes + [0.001, 0, 0])
     fixed = bs.strings.fixed
-    shift = moved[~fixed] - bs.strings.points[~fixed]
+    shift = moved[~fixed] - rest[~fixed]
     np.testing.assert_allclose(shift, np.broadcast_to([0.001, 0, 0], shift.shape), atol=1e-12)
     np.testing.assert_allclose(moved[fixed], bs.strings.points[fixed], atol=0)
+    np.testing.assert_allclose(rest[fixed], bs.strings.points[fixed], atol=0)
     with pytest.raises(ValueError, match="embedding has"):
         bind_strings(
             bs.strings,

@@ -204,7 +204,7 @@ def voxel_model_from(
     used[strings.segments.ravel()] = True
     # embed only the points that the segments use (unused reference nodes stay unbound)
     pts = strings.points[free & used]
-    embedding = vm.embed(pts)
+    embedding = _embed_inside(vm, pts)
     sub = _compact_points(strings, free & used)
     bound = bind_strings(
         sub, embedding=embedding, hexes=vm.mesh.hexes, node_count=vm.mesh.node_count
@@ -220,6 +220,18 @@ def voxel_model_from(
         members=all_entries.membership(vm.mesh.element_count),
         voxel=vm,
     )
+
+
+def _embed_inside(vm: VoxelMesh, points: np.ndarray) -> EmbeddedPoints:
+    """Embed points in the voxel mesh; a point outside every element is attached to the
+    nearest point of its nearest element (local coordinates clamped to the cell), so a
+    string muscle pulls on the tissue surface instead of on an extrapolated point whose
+    negative weights push some nodes outwards."""
+    from sim.hexmesh import trilinear_weights
+
+    emb = vm.embed(points)
+    local = (points - vm.origin) / vm.spacing - vm.cells[emb.element]
+    return EmbeddedPoints(emb.element, trilinear_weights(np.clip(local, 0.0, 1.0)))
 
 
 def _compact_points(strings, keep_free: np.ndarray):
