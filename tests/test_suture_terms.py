@@ -203,7 +203,9 @@ def test_face_samples_cover_faces_at_spacing():
     face, bary = face_samples(v, f, np.array([0]), spacing=1 * MM)
     np.testing.assert_allclose(bary.sum(axis=1), 1)
     pts = bary @ v
-    assert len(face) == 21  # longest edge 5 mm: 5 divisions, (5 + 1)(5 + 2) / 2 samples
+    # 3 vertices, 3 + 2 + 4 points on the 4, 3 and 5 mm edges, 6 inside (5 divisions)
+    assert len(face) == 18
+    assert len(np.unique(np.round(pts / MM, 9), axis=0)) == 18
     # every point of the triangle is within one spacing of a sample
     r = np.random.default_rng(3).random((200, 2))
     r = np.where(r.sum(1, keepdims=True) > 1, 1 - r, r)

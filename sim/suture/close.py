@@ -3,8 +3,11 @@
 The wound walls, now pressed together inside the tongue, are removed; what remains is the
 outer surface with a slit-shaped hole whose boundary is the rim: two near-coincident edges that
 share their ends. The hole is zipped by a strip of triangles between the two edges, advancing
-along whichever edge gives the shorter new diagonal. The result is checked: watertight,
-consistently wound, positive volume, no self-intersection.
+along whichever edge gives the shorter new diagonal. Where the two edges cross each other
+(they zig-zag within the remaining gap) the strip folds; the seam is then relaxed: the seam
+vertices and their neighbours within ``rings`` edges are moved towards the mean of their
+neighbours (Laplacian smoothing, a few sweeps), growing the band until no triangle crosses
+another. The result is checked: watertight, consistently wound, positive volume.
 """
 
 from __future__ import annotations
@@ -77,11 +80,13 @@ def close_wound(
     edge_a: np.ndarray,
     edge_b: np.ndarray,
     other_loops: tuple[np.ndarray, ...] = (),
+    max_rings: int = 4,
 ) -> ClosedSurface:
     """Remove the wound faces and zip the rim ``edge_a``/``edge_b`` (vertex chains sharing
     their ends, indices into ``vertices``) closed; further small rim loops ``other_loops`` are
-    filled by a zipper between their halves. Raises :class:`CloseError` if the result is not a
-    watertight, consistently oriented surface with positive volume."""
+    filled by a zipper between their halves; a folded seam is relaxed over at most
+    ``max_rings`` rings of neighbours (see the module docstring). Raises
+    :class:`CloseError` if the result is not a watertight, consistently oriented surface."""
     vertices = np.asarray(vertices, dtype=float)
     keep = np.asarray(faces)[~np.asarray(wound_faces, dtype=bool)]
     patches = [zipper(edge_a, edge_b, vertices)]
@@ -102,6 +107,37 @@ def close_wound(
     if not mesh.is_winding_consistent:
         raise CloseError("the closed surface is not consistently oriented")
     seam = remap[np.unique(np.concatenate([edge_a, edge_b]))]
-    v = np.asarray(mesh.vertices)
+    v = np.array(mesh.vertices)
     f = np.asarray(mesh.faces)
-    return ClosedSurface(v, f, seam, count_self_intersections(v, f))
+    crossings = count_self_intersections(v, f)
+    neighbours = mesh.vertex_neighbors
+    for rings in range(1, max_rings + 1):
+        if crossings == 0:
+            break
+        v = relax(v, neighbours, band(neighbours, seam, rings), sweeps=5 * rings)
+        crossings = count_self_intersections(v, f)
+    return ClosedSurface(v, f, seam, crossings)
+
+
+def band(neighbours, seam: np.ndarray, rings: int) -> np.ndarray:
+    """(k,) int: the seam vertices and every vertex within ``rings`` edges of them."""
+    out = set(int(i) for i in seam)
+    front = set(out)
+    for _ in range(rings):
+        front = {j for i in front for j in neighbours[i]} - out
+        out |= front
+    return np.array(sorted(out), dtype=np.int64)
+
+
+def relax(vertices: np.ndarray, neighbours, moving: np.ndarray, sweeps: int) -> np.ndarray:
+    """Laplacian smoothing of the ``moving`` vertices (the others stay): each sweep moves
+    every moving vertex halfway to the mean of its neighbours."""
+    v = vertices.copy()
+    counts = np.array([len(neighbours[i]) for i in moving])
+    flat = np.concatenate([np.asarray(neighbours[i], dtype=np.int64) for i in moving])
+    owner = np.repeat(np.arange(len(moving)), counts)
+    for _ in range(sweeps):
+        mean = np.zeros((len(moving), 3))
+        np.add.at(mean, owner, v[flat])
+        v[moving] = 0.5 * v[moving] + 0.5 * mean / counts[:, None]
+    return v

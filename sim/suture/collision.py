@@ -44,42 +44,74 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.where(norm > 0, norm, 1.0)
 
 
-def _barycentric_lattice(level: int) -> np.ndarray:
-    """(k, 3) barycentric coordinates of a triangle lattice with ``level`` divisions."""
-    ij = [(i, j) for i in range(level + 1) for j in range(level + 1 - i)]
-    b = np.array([[level - i - j, i, j] for i, j in ij], dtype=float) / level
-    return b
-
-
 def face_samples(
     vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, spacing: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Samples on the faces ``face_ids``: (face of each sample (K,), barycentric (K, 3)).
+    """Samples on the faces ``face_ids``, each point once: (face of each sample (K,),
+    barycentric coordinates in that face (K, 3)).
 
-    Each face gets a lattice with ``ceil(longest edge / spacing)`` divisions (shared edges and
-    vertices are sampled by both faces; harmless for a penalty)."""
+    The faces' vertices; points along every edge longer than ``spacing`` (``ceil(L /
+    spacing) - 1`` of them, evenly spaced); and the interior points of a triangle lattice
+    with ``ceil(longest edge / spacing)`` divisions on each face."""
     if not spacing > 0:
         raise ValueError(f"sample spacing must be > 0 m, got {spacing!r}")
-    tri = vertices[faces[face_ids]]
-    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
-    levels = np.maximum(1, np.ceil(edges / spacing).astype(int))
+    face_ids = np.asarray(face_ids, dtype=np.int64)
+    tri = faces[face_ids]
     out_f, out_b = [], []
-    for level in np.unique(levels):
+    # vertices: each once, on the first listed face that has it
+    corner = tri.ravel()
+    _, first = np.unique(corner, return_index=True)
+    out_f.append(face_ids[first // 3])
+    out_b.append(np.eye(3)[first % 3])
+    # edges: each once, on the first face that has it
+    pairs = np.array([[0, 1], [1, 2], [2, 0]])
+    ends = tri[:, pairs].reshape(-1, 2)
+    _, first = np.unique(np.sort(ends, axis=1), axis=0, return_index=True)
+    lengths = np.linalg.norm(vertices[ends[first, 0]] - vertices[ends[first, 1]], axis=1)
+    count = np.ceil(lengths / spacing).astype(int) - 1
+    for n in np.unique(count[count > 0]):
+        rows = first[count == n]
+        t = np.arange(1, n + 1) / (n + 1)
+        local = pairs[rows % 3]  # (r, 2) corner indices within the face
+        bary = np.zeros((len(rows), n, 3))
+        r = np.arange(len(rows))[:, None]
+        bary[r, :, local[:, :1]] = 1.0 - t
+        bary[r, :, local[:, 1:]] = t
+        out_f.append(np.repeat(face_ids[rows // 3], n))
+        out_b.append(bary.reshape(-1, 3))
+    # interiors
+    edges = np.linalg.norm(vertices[tri] - vertices[np.roll(tri, 1, axis=1)], axis=2)
+    levels = np.ceil(edges.max(axis=1) / spacing).astype(int)
+    for level in np.unique(levels[levels >= 3]):
+        ij = [(i, j) for i in range(1, level) for j in range(1, level - i)]
+        bary = np.array([[level - i - j, i, j] for i, j in ij], dtype=float) / level
         fs = face_ids[levels == level]
-        b = _barycentric_lattice(int(level))
-        out_f.append(np.repeat(fs, len(b)))
-        out_b.append(np.tile(b, (len(fs), 1)))
+        out_f.append(np.repeat(fs, len(bary)))
+        out_b.append(np.tile(bary, (len(fs), 1)))
     return np.concatenate(out_f), np.concatenate(out_b)
 
 
 def sample_combinations(
     surface: NodeCombination, faces: np.ndarray, sample_face: np.ndarray, bary: np.ndarray
 ) -> NodeCombination:
-    """Samples as node combinations: barycentric mixes of their face's vertex combinations."""
+    """Samples as node combinations: barycentric mixes of their face's vertex combinations,
+    with repeated nodes merged (padded with zero weights on the first node)."""
     corners = faces[sample_face]  # (K, 3)
     nodes = surface.nodes[corners].reshape(len(corners), -1)
     weights = (surface.weights[corners] * bary[:, :, None]).reshape(len(corners), -1)
-    return NodeCombination(nodes, weights)
+    order = np.argsort(nodes, axis=1, kind="stable")
+    nodes = np.take_along_axis(nodes, order, axis=1)
+    weights = np.take_along_axis(weights, order, axis=1)
+    new = np.ones(nodes.shape, dtype=bool)
+    new[:, 1:] = nodes[:, 1:] != nodes[:, :-1]
+    slot = np.cumsum(new, axis=1) - 1
+    width = int(slot.max()) + 1
+    merged_nodes = np.repeat(nodes[:, :1], width, axis=1)
+    merged_weights = np.zeros((len(nodes), width))
+    rows = np.broadcast_to(np.arange(len(nodes))[:, None], nodes.shape)
+    merged_nodes[rows[new], slot[new]] = nodes[new]
+    np.add.at(merged_weights, (rows, slot), weights)
+    return NodeCombination(merged_nodes, merged_weights)
 
 
 @dataclass(frozen=True)

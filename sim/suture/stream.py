@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.fem.dynamics import DynamicsOptions, simulate
-from sim.fem.loads import Loads
+from sim.fem.loads import Loads, ScaledForce
 from sim.fem.model import FEModel
 from sim.muscle_field import MuscleField
 from sim.suture.close import close_wound
@@ -59,15 +59,15 @@ class SutureParams:
     per-element incompressibility would lock the closure.
     """
 
-    force_magnitude: float = 0.02
+    force_magnitude: float = 0.3
     decay_length: float = 1.0e-3
     contact_stiffness: float = 50.0
     contact_thickness: float = 5.0e-5
     contact_softness: float = 5.0e-5
-    contact_spacing: float = 0.8e-3
-    knot_stiffness: float = 500.0
+    contact_spacing: float = 1.5e-3
+    knot_stiffness: float = 2000.0
     time_step: float = 0.01
-    pull_steps: int = 30
+    pull_steps: int = 10
     target_tolerance: float = 2.0e-4
     settle_seconds: float = 1.0
     settle_time_step: float = 0.1
@@ -325,10 +325,17 @@ def suture(
     empty = np.zeros((0, 3))
     settled = 0
     if settle_steps:
+        duration = settle_steps * params.settle_time_step
+
+        def tied(t: float) -> Loads:
+            # the knots tighten over the first half of the settling (a sudden stiff spring
+            # across a millimetre gap would tear the first time step), then hold
+            return Loads(forces=(ScaledForce(knots, min(1.0, 2.0 * t / duration)),))
+
         states = simulate(
             model,
-            Loads(forces=(knots, contact)),
-            duration=settle_steps * params.settle_time_step,
+            tied,
+            duration=duration,
             x0=x,
             v0=v,
             stop=stop_event,

@@ -1,0 +1,114 @@
+"""Suturing a cone-shaped wound cut from the top of a box (synthetic, coarse): the walls
+close, the surface stays watertight without self-intersection, tissue volume is kept, the
+muscle field moves with the tissue, the stream reports progress and can be cancelled; then
+the post-op model of the sutured box."""
+
+import threading
+
+import numpy as np
+import pytest
+import trimesh
+from suture_box import MM, box_wound
+
+from sim.muscle_field import MuscleField
+from sim.postop import PostopError, build_postop
+from sim.resection.winding import inside
+from sim.suture import SutureFrame, SutureParams, SutureResult, Wound, suture
+from sim.voxel import Attachments, voxelize
+
+MM3 = 1e-9
+
+
+def _box_case(element_volume=39 * MM3):
+    w = box_wound()
+    g = np.stack(np.meshgrid(np.linspace(0, 40, 9), np.linspace(-15, 15, 7), indexing="ij"), -1)
+    jaw = np.column_stack([g.reshape(-1, 2) * MM, np.zeros(63)])
+    attachments = Attachments(jaw=jaw, hyoid=jaw[:1], tip=np.array([0, 0, 10 * MM]))
+    vm = voxelize(w.vertices, w.faces, element_volume, attachments)
+    # a muscle field on a 1.5 mm lattice of the box, fibres along x, minus the cut samples
+    ijk = np.indices((26, 20, 13)).reshape(3, -1).T
+    pts = (ijk + 0.5) * 1.5 * MM + np.array([0, -15 * MM, 0])
+    keep = inside(pts, w.vertices, w.faces)
+    pts = pts[keep]
+    field = MuscleField(
+        pts, np.tile([1.0, 0, 0], (len(pts), 1)), np.zeros(len(pts), int), ("A", "STY_L", "STY_R")
+    )
+    volume = trimesh.Trimesh(w.vertices, w.faces, process=False).volume
+    wound = Wound(vm, w.wound_faces, w.border, w.halfway, w.closure, w.normal, field, volume)
+    return w, wound, attachments
+
+
+@pytest.fixture(scope="module")
+def sutured():
+    w, wound, attachments = _box_case()
+    frames = list(suture(wound, SutureParams()))
+    return w, wound, attachments, frames
+
+
+def test_stream_of_frames_ends_in_result(sutured):
+    _, wound, _, frames = sutured
+    *steps, result = frames
+    assert isinstance(result, SutureResult)
+    assert all(isinstance(f, SutureFrame) for f in steps)
+    progress = [f.progress for f in steps]
+    assert np.all(np.diff(progress) > 0) and 0 < progress[0] and progress[-1] <= 1
+    assert {f.stage for f in steps} == {"pull", "settle"}
+    first = steps[0]
+    assert first.surface_vertices.shape == wound.voxel.surface_vertices.shape
+    assert first.force_vectors.shape == first.targets.shape == (2 * len(wound.border), 3)
+    # stage 1 brings the points steadily nearer their targets
+    pulls = [f.max_target_distance for f in steps if f.stage == "pull"]
+    assert np.all(np.diff(pulls) < 0)
+
+
+def test_walls_closed_surface_valid_volume_kept(sutured):
+    w, _, _, frames = sutured
+    result = frames[-1]
+    assert result.max_gap_m < 0.5 * MM
+    mesh = trimesh.Trimesh(result.vertices, result.faces, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert result.self_intersections == 0
+    # post-op volume = pre-op volume - resected volume, within 5 %
+    np.testing.assert_allclose(result.volume, w.box_volume - w.cut_volume, rtol=0.05)
+
+
+def test_field_moves_with_the_tissue(sutured):
+    _, wound, _, frames = sutured
+    result = frames[-1]
+    assert len(result.field) == len(wound.field)
+    inner = inside(result.field.points, result.vertices, result.faces)
+    assert inner.mean() > 0.97
+    np.testing.assert_allclose(np.linalg.norm(result.field.directions, axis=1), 1.0)
+
+
+def test_cancel_ends_without_result():
+    _, wound, _ = _box_case(141 * MM3)
+    stop = threading.Event()
+    seen = []
+    for item in suture(wound, SutureParams(), stop_event=stop):
+        seen.append(item)
+        stop.set()
+    assert len(seen) == 1 and isinstance(seen[0], SutureFrame)
+
+
+def test_postop_fibrosis_grows_with_extent(sutured):
+    _, _, attachments, frames = sutured
+    result = frames[-1]
+    sigma = np.full(3, 1e5)
+    models = [
+        build_postop(result, 39 * MM3, extent, 6.0, attachments=attachments, sigma_max=sigma)
+        for extent in (0.0, 3 * MM, 7 * MM)
+    ]
+    counts = [m.fibrosis_count for m in models]
+    assert counts[0] == 0 and counts[0] < counts[1] < counts[2]
+    m = models[2]
+    assert np.all(m.scar_distance[m.fibrosis] <= 7 * MM)
+    assert np.all(m.scar_distance[~m.fibrosis] > 7 * MM)
+    scale = m.stiffness_scale(np.zeros(3))
+    np.testing.assert_allclose(scale[m.fibrosis], 6.0)
+    np.testing.assert_allclose(scale[~m.fibrosis], 1.0)
+    # the new mesh fills the sutured surface
+    np.testing.assert_allclose(m.voxel.volume, result.volume, rtol=0.1)
+    assert len(m.tongue.fibres) > 0
+    with pytest.raises(PostopError, match="factor"):
+        build_postop(result, 39 * MM3, 7 * MM, 0.5, attachments=attachments, sigma_max=sigma)
