@@ -4,10 +4,10 @@ The wound walls, now pressed together inside the tongue, are removed; what remai
 outer surface with a slit-shaped hole whose boundary is the rim: two near-coincident edges that
 share their ends. The hole is zipped by a strip of triangles between the two edges, advancing
 along whichever edge gives the shorter new diagonal. Where the two edges cross each other
-(they zig-zag within the remaining gap) the strip folds; the seam is then relaxed: the seam
-vertices and their neighbours within ``rings`` edges are moved towards the mean of their
-neighbours (Laplacian smoothing, a few sweeps), growing the band until no triangle crosses
-another. The result is checked: watertight, consistently wound, positive volume.
+(they zig-zag within the remaining gap) the strip would fold, so the seam is relaxed: the
+seam vertices and their neighbours within one edge are moved towards the mean of their
+neighbours (Laplacian smoothing, a few sweeps); if triangles still cross, the band grows ring
+by ring until none does. The result is checked: watertight, consistently wound, positive volume.
 """
 
 from __future__ import annotations
@@ -109,9 +109,10 @@ def close_wound(
     seam = remap[np.unique(np.concatenate([edge_a, edge_b]))]
     v = np.array(mesh.vertices)
     f = np.asarray(mesh.faces)
-    crossings = count_self_intersections(v, f)
     neighbours = mesh.vertex_neighbors
-    for rings in range(1, max_rings + 1):
+    v = relax(v, neighbours, band(neighbours, seam, 1), sweeps=5)
+    crossings = count_self_intersections(v, f)
+    for rings in range(2, max_rings + 1):
         if crossings == 0:
             break
         v = relax(v, neighbours, band(neighbours, seam, rings), sweeps=5 * rings)
