@@ -4,11 +4,18 @@ Stage 1 (``"pull"``): point forces at the border ring Pv(i) and the halfway ring
 embedded in the FE mesh of the resected tongue, pull both walls towards their targets on the
 virtual plane (:mod:`sim.suture.targets`, :mod:`sim.suture.forces`) while the wound walls
 collide as surfaces (:mod:`sim.suture.collision`); implicit Euler steps
-(:func:`sim.fem.dynamics.simulate`) until every point is within ``params.target_tolerance`` of its
-target or ``params.pull_steps`` steps have run. Stage 2 (``"settle"``): the closest pairs of rim
-points of the two edges are tied by virtual knots (:mod:`sim.suture.knots`), the point forces
-are released and the tissue settles for ``params.settle_seconds`` under gravity alone. Then the
-remaining hole is closed (:mod:`sim.suture.close`), the muscle field is carried along
+(:func:`sim.fem.dynamics.simulate`) until every point is within ``params.target_tolerance``
+of its target or ``params.pull_steps`` steps have run. The voxels that hold the wound walls
+are partly empty, so their stiffness is scaled down (``params.wound_element_scale``).
+
+Stage 2 (``"settle"``): the closest pairs of rim points of the two edges are tied by virtual
+knots (:mod:`sim.suture.knots`, tightened over the first half of the stage), the point forces
+are released and the tissue settles for ``params.settle_seconds`` under gravity and the
+knots alone. The wall contact is not evaluated in this stage: the knots hold the edges
+together and the walls are removed when the hole is closed, and the contact term costs most
+of a step's time.
+
+Then the remaining hole is closed (:mod:`sim.suture.close`), the muscle field is carried along
 (:mod:`sim.suture.field`) and the FE mesh is discarded.
 
 Each step yields a :class:`SutureFrame` (surface vertices, the point forces and targets for
@@ -243,11 +250,10 @@ def suture(
     face_side = np.zeros(len(faces), dtype=np.int64)
     face_side[wound_ids] = np.where(plane.coordinates(centroids)[:, 2] >= 0, 1, -1)
     sample_side = face_side[sample_face]
-    keep = _away_from_crease(
-        np.einsum("kj,kjd->kd", bary, rest_vertices[faces[sample_face]]),
-        sample_side,
-        2.0 * params.contact_spacing,
-    )
+    sample_points = np.einsum("kj,kjd->kd", bary, rest_vertices[faces[sample_face]])
+    scale = np.ones(mesh.element_count)
+    scale[np.unique(voxel.embed(sample_points).element)] = params.wound_element_scale
+    keep = _away_from_crease(sample_points, sample_side, 2.0 * params.contact_spacing)
     sample_face, bary, sample_side = sample_face[keep], bary[keep], sample_side[keep]
     contact = WallContact(
         surface,
@@ -264,9 +270,6 @@ def suture(
     loops = rim_loops(faces, wound.wound_faces)
     edge_a, edge_b = split_loop(loops[0], rest_vertices, plane)
 
-    sample_points = np.einsum("kj,kjd->kd", bary, rest_vertices[faces[sample_face]])
-    scale = np.ones(mesh.element_count)
-    scale[np.unique(voxel.embed(sample_points).element)] = params.wound_element_scale
     model = FEModel.from_mesh(
         mesh,
         gravity=(0.0, 0.0, -9.81) if params.gravity else (0.0, 0.0, 0.0),
