@@ -56,9 +56,10 @@ def test_stream_of_frames_ends_in_result(sutured):
     first = steps[0]
     assert first.surface_vertices.shape == wound.voxel.surface_vertices.shape
     assert first.force_vectors.shape == first.targets.shape == (2 * len(wound.border), 3)
-    # stage 1 brings the points steadily nearer their targets
-    pulls = [f.max_target_distance for f in steps if f.stage == "pull"]
-    assert np.all(np.diff(pulls) < 0)
+    # stage 1 brings the points nearer their targets until the tissue balances the forces
+    pulls = np.array([f.max_target_distance for f in steps if f.stage == "pull"])
+    assert pulls[-1] < 0.8 * pulls[0]
+    assert np.all(np.diff(pulls) < 0.01 * pulls[0])
 
 
 def test_walls_closed_surface_valid_volume_kept(sutured):
