@@ -143,7 +143,10 @@ def evaluate_case(
             progress(lo + (hi - lo) * float(fraction), f"{name}: {message}" if message else name)
 
         start = time.perf_counter()
-        values[spec.name] = spec.compute(inputs, dict(values), part)
+        try:
+            values[spec.name] = spec.compute(inputs, dict(values), part)
+        except RuntimeError as exc:
+            raise RuntimeError(f"step '{spec.name}': {exc}") from exc
         stages[spec.name] = time.perf_counter() - start
         done += w
     man = values["maneuvers"]

@@ -64,7 +64,13 @@ def run(args) -> int:
         raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
     case = load_case(args.case)
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
-    evaluation = evaluate_case(case, args.element_volume, progress)
+    try:
+        evaluation = evaluate_case(case, args.element_volume, progress)
+    except RuntimeError as exc:
+        if not args.quiet:
+            progress.finish()
+        print(f"glossplan evaluate: the simulation failed: {exc}", file=sys.stderr)
+        return 1
     if not args.quiet:
         progress.finish()
     paths = write_outputs(evaluation, args.out)
