@@ -10,7 +10,6 @@ from sim.reference import load_reference
 from sim.studies.reference_comparison import (
     ReferenceComparison,
     compare_group,
-    group_bundles,
     lateral_nodes,
     node_points,
     reference_surface,
@@ -45,12 +44,6 @@ def test_sagittal_section_of_the_rest_surface_passes_through_the_tip():
     assert gap < 1e-6
 
 
-def test_group_bundles():
-    names = ("GGP_L", "GGP_R", "GGM_L", "SL")
-    assert group_bundles(names, "GGP") == ("GGP_L", "GGP_R")
-    assert group_bundles(names, "SL") == ("SL",)
-
-
 @pytest.mark.slow
 def test_one_group_end_to_end(tmp_path):
     from sim.muscles.model import reference_model, simulate_static, voxel_model
@@ -64,10 +57,9 @@ def test_one_group_end_to_end(tmp_path):
         voxel_start=simulate_static(voxel, {}).x,
     )
     assert r.plane == "sagittal" and r.reference_excitation in (0.5, 0.4, 0.3, 0.2, 0.1)
-    a = np.array(list(r.inverse.excitations.values()))
-    assert set(r.inverse.excitations) == {"GGA_L", "GGA_R"}
-    assert np.all((a >= 0) & (a <= 1))
-    np.testing.assert_allclose(a[0], a[1], atol=1e-3)  # a symmetric target, symmetric answer
+    assert set(r.inverse.excitations) == {"GGA"}  # one control for both sides
+    assert 0.0 <= r.inverse.excitations["GGA"] <= 1.0
+    np.testing.assert_allclose(r.inverse.positions[0, 1], 0.0, atol=1e-4)  # stays mid-sagittal
     assert r.residual == pytest.approx(np.linalg.norm(r.inverse.positions - r.reference_points))
     assert len(r.reference_contour) > 20 and len(r.voxel_contour) > 20
     study = ReferenceComparison((r,), {}, 141e-9, True, 1e-4)

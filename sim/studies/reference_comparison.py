@@ -4,11 +4,11 @@ For every muscle group: the group is activated bilaterally at 50 % in the refere
 Buchaillard hex mesh with string muscles; if that equilibrium cannot be found, at the highest
 level of a descending ladder that converges: "just below instability") and the tracked points
 are recorded: the tongue tip, or for TRANS and VERT, which mainly change the width, two lateral
-points. Inverse simulation on the voxel model, with only that group's bundles (both sides,
-each its own excitation), then brings the same material points (the reference points' rest
-positions embedded in the voxel mesh) to the recorded positions. The residual distance and
-the deformed mid-sagittal (tip) or coronal (lateral points) contours of both models are the
-result.
+points. Inverse simulation on the voxel model, with only that group as the control (both
+sides with one excitation, as in the reference), then brings the same material points (the
+reference points' rest positions embedded in the voxel mesh) to the recorded positions. The
+residual distance and the deformed mid-sagittal (tip) or coronal (lateral points) contours of
+both models are the result.
 
 Lateral points: in the coronal slab of +-5 mm about the mean x of the group's element
 centroids, the left reference boundary node whose width coordinate y the group changes most,
@@ -98,14 +98,17 @@ class GroupComparison:
 
     ``reference_excitation``: the level used in the reference model. ``reference_points``
     (P, 3): tracked points at the reference equilibrium; ``rest_points`` (P, 3): their rest
-    positions. ``inverse``: the voxel-model inverse simulation. ``plane``: ``"sagittal"`` or
-    ``"coronal"``; ``plane_origin`` (3,). ``reference_contour`` / ``voxel_contour``: (S, 2, 3)
-    section segments of the deformed surfaces.
+    positions; ``passive_points`` (P, 3): their positions in the reference model's passive
+    (gravity-only) equilibrium. ``inverse``: the voxel-model inverse simulation. ``plane``:
+    ``"sagittal"`` or ``"coronal"``; ``plane_origin`` (3,). ``reference_contour``,
+    ``voxel_contour``, ``rest_contour``: (S, 2, 3) section segments of the deformed surfaces
+    (and of the reference rest surface).
     """
 
     group: str
     reference_excitation: float
     rest_points: np.ndarray
+    passive_points: np.ndarray
     reference_points: np.ndarray
     inverse: InverseResult
     plane: str
@@ -120,8 +123,9 @@ class GroupComparison:
 
     @property
     def reference_displacement(self) -> float:
-        """Largest displacement of a tracked point in the reference model, m."""
-        return float(np.max(np.linalg.norm(self.reference_points - self.rest_points, axis=1)))
+        """Largest displacement of a tracked point that the muscle causes in the reference
+        model (from its passive equilibrium), m."""
+        return float(np.max(np.linalg.norm(self.reference_points - self.passive_points, axis=1)))
 
 
 @dataclass(frozen=True)
@@ -157,11 +161,6 @@ class ReferenceComparison:
             and not self.failed
             and all(r.residual <= 1e-3 for r in self.results),
         }
-
-
-def group_bundles(bundle_names: Sequence[str], group: str) -> tuple[str, ...]:
-    """The bundles of ``group`` (both sides, or SL alone)."""
-    return tuple(b for b in bundle_names if b == group or b.rsplit("_", 1)[0] == group)
 
 
 def compare_group(
@@ -205,7 +204,7 @@ def compare_group(
         voxel,
         target,
         points=voxel.voxel.embed(rest),
-        muscles=group_bundles(voxel.bundle_names, group),
+        muscles=(group,),
         gravity=gravity,
         start=voxel_start,
         options=options,
@@ -224,6 +223,7 @@ def compare_group(
         group=group,
         reference_excitation=float(level),
         rest_points=rest,
+        passive_points=ref_points.positions(reference.mesh.hexes, reference_start),
         reference_points=target,
         inverse=inverse,
         plane=plane,
