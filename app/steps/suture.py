@@ -6,14 +6,17 @@ frame per simulation step: the embedded surface's vertices (mm), so a browser ca
 from __future__ import annotations
 
 import contextlib
+from dataclasses import replace
 
 import numpy as np
 import trimesh
 
 from app.steps.spec import Artifact, StepSpec
+from sim.suture.stream import SutureParams
 
 MM = 1e-3
 MM3 = 1e-9
+_DEFAULTS = SutureParams()
 
 INPUT_SCHEMA = {
     "type": "object",
@@ -22,14 +25,14 @@ INPUT_SCHEMA = {
             "type": "number",
             "exclusiveMinimum": 0.0,
             "maximum": 1.0,
-            "default": 0.02,
+            "default": _DEFAULTS.force_magnitude,
             "description": "magnitude of each point force pulling the walls together, N",
         },
         "decay_length_mm": {
             "type": "number",
             "minimum": 0.05,
             "maximum": 20.0,
-            "default": 1.0,
+            "default": _DEFAULTS.decay_length / MM,
             "description": "the point forces fall off exponentially within this distance of "
             "their targets, mm",
         },
@@ -37,21 +40,22 @@ INPUT_SCHEMA = {
             "type": "integer",
             "minimum": 1,
             "maximum": 500,
-            "default": 30,
-            "description": "most simulation steps of stage 1 (pulling), 10 ms each",
+            "default": _DEFAULTS.pull_steps,
+            "description": "most simulation steps of stage 1 (pulling), "
+            f"{_DEFAULTS.time_step * 1e3:g} ms each",
         },
         "target_tolerance_mm": {
             "type": "number",
             "minimum": 0.01,
             "maximum": 5.0,
-            "default": 0.2,
+            "default": _DEFAULTS.target_tolerance / MM,
             "description": "stage 1 ends when every point is this close to its target, mm",
         },
         "settle_seconds": {
             "type": "number",
             "minimum": 0.0,
             "maximum": 10.0,
-            "default": 1.0,
+            "default": _DEFAULTS.settle_seconds,
             "description": "simulated seconds of stage 2 (knots tied, gravity alone)",
         },
     },
@@ -64,9 +68,8 @@ FRAME_DECIMALS = 3
 
 def params_of(inputs: dict):
     """The :class:`sim.suture.stream.SutureParams` (SI) of recorded inputs."""
-    from sim.suture.stream import SutureParams
-
-    return SutureParams(
+    return replace(
+        _DEFAULTS,
         force_magnitude=float(inputs["force_n"]),
         decay_length=inputs["decay_length_mm"] * MM,
         pull_steps=int(inputs["pull_steps"]),
