@@ -63,6 +63,7 @@ def main() -> None:
                     "settle_steps": result.settle_steps,
                     "max_gap_mm": result.max_gap_m / MM,
                     "self_intersections": result.self_intersections,
+                    "stalls": len(result.stalls),
                     "volume_error_percent": 100
                     * (result.volume / (resection.original_volume - resection.removed_volume) - 1),
                 },

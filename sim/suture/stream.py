@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sim.fem.dynamics import DynamicsOptions, simulate
+from sim.fem.dynamics import DynamicSolveError, DynamicsOptions, simulate
 from sim.fem.loads import Loads, ScaledForce
 from sim.fem.model import FEModel
 from sim.muscle_field import MuscleField
@@ -177,7 +177,8 @@ class SutureResult:
     gap across the suture line before closing; ``self_intersections`` of the closed surface;
     ``seconds`` wall time; ``volume`` m^3 of the closed surface; ``wound_volume`` m^3 of the
     resected surface it came from; ``knot_count``; ``pull_steps``/``settle_steps`` run;
-    ``max_target_distance`` m when stage 1 ended."""
+    ``max_target_distance`` m when stage 1 ended; ``stalls``: messages of time steps that did
+    not converge (each ended its stage early at the last converged state)."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -192,6 +193,7 @@ class SutureResult:
     pull_steps: int
     settle_steps: int
     max_target_distance: float
+    stalls: tuple[str, ...] = ()
 
 
 def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> np.ndarray:
@@ -205,6 +207,16 @@ def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> 
             d, _ = cKDTree(points[other]).query(points[mine])
             keep[mine] = d > distance
     return keep
+
+
+def _converged(states, stalls: list[str]):
+    """The states of a simulation until a time step fails to converge; the failure's message
+    goes to ``stalls`` and the stage ends at the last converged state (the suture goes on
+    from there: a stage that cannot progress further is done)."""
+    try:
+        yield from states
+    except DynamicSolveError as err:
+        stalls.append(str(err))
 
 
 def _stopped(stop_event: threading.Event | None) -> bool:
@@ -284,17 +296,18 @@ def suture(
     no_knots = np.zeros((0, 2, 3))
     distance = float(pull.distances(x).max())
     pulled = 0
+    stalls: list[str] = []
     if distance > params.target_tolerance:
         states = simulate(
             model,
             Loads(forces=(pull, contact)),
             duration=params.pull_steps * params.time_step,
             stop=stop_event,
-            options=DynamicsOptions(dt=params.time_step),
+            options=DynamicsOptions(dt=params.time_step, rtol=1e-2, max_iterations=40),
             device=device,
         )
         try:
-            for state in states:
+            for state in _converged(states, stalls):
                 x, v = state.x, state.v
                 pulled += 1
                 q, fvec = pull.point_forces(x)
@@ -342,11 +355,11 @@ def suture(
             x0=x,
             v0=v,
             stop=stop_event,
-            options=DynamicsOptions(dt=params.settle_time_step),
+            options=DynamicsOptions(dt=params.settle_time_step, rtol=1e-2, max_iterations=40),
             device=device,
         )
         try:
-            for state in states:
+            for state in _converged(states, stalls):
                 x, v = state.x, state.v
                 settled += 1
                 ends = np.stack([knots.a.values(x), knots.b.values(x)], axis=1)
@@ -385,4 +398,5 @@ def suture(
         pull_steps=pulled,
         settle_steps=settled,
         max_target_distance=distance,
+        stalls=tuple(stalls),
     )
