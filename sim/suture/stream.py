@@ -303,7 +303,7 @@ def suture(
             Loads(forces=(pull, contact)),
             duration=params.pull_steps * params.time_step,
             stop=stop_event,
-            options=DynamicsOptions(dt=params.time_step, rtol=1e-2, max_iterations=40),
+            options=DynamicsOptions(dt=params.time_step, rtol=1e-2, max_iterations=15),
             device=device,
         )
         try:
@@ -355,7 +355,7 @@ def suture(
             x0=x,
             v0=v,
             stop=stop_event,
-            options=DynamicsOptions(dt=params.settle_time_step, rtol=1e-2, max_iterations=40),
+            options=DynamicsOptions(dt=params.settle_time_step, rtol=1e-2, max_iterations=15),
             device=device,
         )
         try:
