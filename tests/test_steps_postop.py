@@ -81,7 +81,9 @@ def test_suture_streams_frames(planned):
     n_vertices = faces.max() + 1
     for f in frames:
         assert np.asarray(f["surface_vertices_mm"]).shape == (n_vertices, 3)
-    assert [f["stage"] for f in frames][0] == "pull" and frames[-1]["stage"] == "settle"
+    stages = [f["stage"] for f in frames]
+    assert stages[0] == "pull" and set(stages) <= {"pull", "settle"}
+    assert stages == sorted(stages)  # every pull frame before every settle frame
     progress = [f["progress"] for f in frames]
     assert progress == sorted(progress) and 0 < progress[0] and progress[-1] <= 1
     # the walls come together: the points end nearer their targets than they started
@@ -126,14 +128,14 @@ def test_exports(planned, tmp_path):
 def test_maneuvers_step_and_session_report(planned):
     s, _, _, _, _ = planned
     inputs = {
-        "maneuvers": [m for m in STEPS["maneuvers"]["maneuvers"] if m["name"] in ("left", "right")],
+        "maneuvers": [m for m in STEPS["maneuvers"]["maneuvers"] if m["name"] in ("left", "down")],
         "fibrosis_variants": [{"extent_mm": 14, "factor": 24}],
     }
     s.run_step("maneuvers", inputs, wait=True)
     try:
         summary = s.state()["steps"][-1]["summary"]
         d = summary["travelled_distance_mm"]
-        assert set(d) == {"left", "right"}
+        assert set(d) == {"left", "down"}
         for row in d.values():
             assert list(row) == ["preop", "postop", "14mm_x24"]
             assert all(v > 0 for v in row.values())
