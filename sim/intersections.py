@@ -2,14 +2,14 @@
 
 Two triangles in general position intersect iff an edge of one pierces the other, so every
 mesh edge is tested (Moller-Trumbore, vectorised) against the triangles whose bounding boxes
-overlap its own and that share no vertex with it. Candidate pairs come from a k-d tree on
-triangle centroids with a radius of the largest triangle extent.
+overlap its own and that share no vertex with it. Candidate pairs come from one bulk R-tree
+query (rtree) of the edges' boxes against the triangles' boxes.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+import rtree
 
 
 def _candidate_edge_face_pairs(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray):
@@ -17,17 +17,16 @@ def _candidate_edge_face_pairs(vertices: np.ndarray, faces: np.ndarray, edges: n
     lo, hi = tri.min(axis=1), tri.max(axis=1)
     seg = vertices[edges]
     slo, shi = seg.min(axis=1), seg.max(axis=1)
-    centres_f = 0.5 * (lo + hi)
-    centres_e = 0.5 * (slo + shi)
-    reach = 0.5 * (np.linalg.norm(hi - lo, axis=1).max() + np.linalg.norm(shi - slo, axis=1).max())
-    pairs = cKDTree(centres_e).query_ball_tree(cKDTree(centres_f), r=reach)
-    counts = np.fromiter((len(p) for p in pairs), dtype=np.int64, count=len(pairs))
-    if counts.sum() == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    e_idx = np.repeat(np.arange(len(edges)), counts)
-    f_idx = np.fromiter((j for p in pairs for j in p), dtype=np.int64, count=counts.sum())
-    overlap = np.all((slo[e_idx] <= hi[f_idx]) & (shi[e_idx] >= lo[f_idx]), axis=1)
-    e_idx, f_idx = e_idx[overlap], f_idx[overlap]
+    # bulk R-tree query of every edge's box against the triangles' boxes: the work follows
+    # the real overlaps, so long thin triangles (as a boolean leaves them) cost no more
+    pad = 1e-12 * float(np.abs(vertices).max() + 1.0)
+    props = rtree.index.Property(dimension=3)
+    tree = rtree.index.Index(
+        ((i, (*lo[i] - pad, *hi[i] + pad), None) for i in range(len(faces))), properties=props
+    )
+    f_idx, counts = tree.intersection_v(slo - pad, shi + pad)
+    e_idx = np.repeat(np.arange(len(edges)), counts.astype(np.int64))
+    f_idx = np.asarray(f_idx, dtype=np.int64)
     fv = faces[f_idx]
     shares = (fv == edges[e_idx, :1]).any(axis=1) | (fv == edges[e_idx, 1:]).any(axis=1)
     return e_idx[~shares], f_idx[~shares]
