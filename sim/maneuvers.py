@@ -262,6 +262,7 @@ def activation_patterns(
     """Each maneuver's excitations by inverse simulation on ``preop`` (every bundle
     controlled). ``progress(fraction, message)`` is called before each solve. ``rest``: the
     pre-op (rest tip, rest positions) if known (:func:`rest_tip`)."""
+    from sim.inverse import ForwardSolveError
     from sim.inverse.tongue import tongue_inverse
 
     check_maneuvers(maneuvers)
@@ -271,9 +272,15 @@ def activation_patterns(
         progress(i / len(maneuvers), f"inverse simulation: {m.name}")
         target = tip0 + m.displacement
         initial = _mirrored_start(m, maneuvers[:i], out, preop.bundle_names)
-        res = tongue_inverse(
-            preop, target[None], start=x0, initial=initial, options=inverse_options
-        )
+        try:
+            res = tongue_inverse(
+                preop, target[None], start=x0, initial=initial, options=inverse_options
+            )
+        except ForwardSolveError:
+            if initial is None:
+                raise
+            # the mirrored start has no equilibrium of its own: start from rest instead
+            res = tongue_inverse(preop, target[None], start=x0, options=inverse_options)
         out.append(
             ActivationPattern(
                 maneuver=m.name,
