@@ -57,3 +57,25 @@ def test_stream_stops_and_evaluates_time_dependent_loads():
     first = next(stream)
     stream.close()
     assert first.t == 0.01
+
+
+def test_adaptive_stepping_halves_a_failing_step_and_still_settles():
+    """A step the plain stream cannot converge (too few Newton iterations for a large time
+    step on a sudden load) is retried at half the step; the run still reaches the end time
+    and the static solution."""
+    import pytest
+
+    from sim.fem.dynamics import DynamicSolveError, simulate_adaptive
+
+    model = _cantilever()
+    static = solve_static(model, options=NewtonOptions(rtol=1e-9))
+    sag = np.abs(static.x - model.mesh.nodes).max()
+    opts = DynamicsOptions(dt=0.25, max_iterations=4, rtol=1e-4)
+    with pytest.raises(DynamicSolveError):
+        list(simulate(model, duration=2.0, options=opts))
+    states = list(simulate_adaptive(model, duration=2.0, options=opts, halvings=6))
+    np.testing.assert_allclose(states[-1].t, 2.0)
+    steps = np.diff([0.0] + [s.t for s in states])
+    assert steps.min() < opts.dt  # it did halve
+    assert np.all(steps <= opts.dt + 1e-12)
+    np.testing.assert_allclose(states[-1].x, static.x, atol=2e-3 * sag)

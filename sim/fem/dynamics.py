@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -215,3 +215,61 @@ def simulate(
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
     finally:
         factor.release()
+
+
+def simulate_adaptive(
+    model: FEModel,
+    loads: Loads | Callable[[float], Loads] | None = None,
+    *,
+    duration: float,
+    x0: np.ndarray | None = None,
+    v0: np.ndarray | None = None,
+    t0: float = 0.0,
+    stop: threading.Event | None = None,
+    options: DynamicsOptions | None = None,
+    device: str | None = None,
+    halvings: int = 4,
+    regrow_after: int = 4,
+) -> Iterator[DynamicState]:
+    """:func:`simulate` with time-step control: a step that does not converge is retried from
+    the last converged state with half the time step (at most ``halvings`` times), and after
+    ``regrow_after`` converged steps the step doubles back towards ``options.dt``. Raises
+    :class:`DynamicSolveError` when a step fails at the smallest time step too. Yields every
+    converged state, so a stage may yield more states than ``duration / dt``."""
+    opts = options or DynamicsOptions()
+    x = None if x0 is None else np.asarray(x0, dtype=float)
+    v = None if v0 is None else np.asarray(v0, dtype=float)
+    t, end, level = float(t0), float(t0) + float(duration), 0
+    while t < end - 1e-9 * opts.dt:
+        if stop is not None and stop.is_set():
+            return
+        dt = opts.dt / 2**level
+        whole = int(np.floor((end - t) / dt + 1e-9))  # full steps left at this step size
+        if whole == 0:
+            dt = end - t  # a last, shorter step lands exactly on the end time
+            chunk = dt
+        else:
+            chunk = (whole if level == 0 else min(whole, regrow_after)) * dt
+        states = simulate(
+            model,
+            loads,
+            duration=chunk,
+            x0=x,
+            v0=v,
+            t0=t,
+            stop=stop,
+            options=replace(opts, dt=dt),
+            device=device,
+        )
+        try:
+            for state in states:
+                x, v, t = state.x, state.v, state.t
+                yield state
+        except DynamicSolveError:
+            if level >= halvings:
+                raise
+            level += 1
+            continue
+        finally:
+            states.close()
+        level = max(level - 1, 0)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sim.fem.dynamics import DynamicSolveError, DynamicsOptions, simulate
+from sim.fem.dynamics import DynamicSolveError, DynamicsOptions, simulate_adaptive
 from sim.fem.loads import Loads, ScaledForce
 from sim.fem.model import FEModel
 from sim.muscle_field import MuscleField
@@ -298,7 +298,7 @@ def suture(
     pulled = 0
     stalls: list[str] = []
     if distance > params.target_tolerance:
-        states = simulate(
+        states = simulate_adaptive(
             model,
             Loads(forces=(pull, contact)),
             duration=params.pull_steps * params.time_step,
@@ -316,7 +316,7 @@ def suture(
                     "pull",
                     pulled - 1,
                     state.t,
-                    pulled / total,
+                    min(state.t / params.time_step, params.pull_steps) / total,
                     surface.values(x),
                     q,
                     fvec,
@@ -348,7 +348,7 @@ def suture(
             # across a millimetre gap would tear the first time step), then hold
             return Loads(forces=(ScaledForce(knots, min(1.0, 2.0 * t / duration)),))
 
-        states = simulate(
+        states = simulate_adaptive(
             model,
             tied,
             duration=duration,
@@ -367,7 +367,7 @@ def suture(
                     "settle",
                     settled - 1,
                     state.t,
-                    (params.pull_steps + settled) / total,
+                    (params.pull_steps + min(state.t, duration) / params.settle_time_step) / total,
                     surface.values(x),
                     empty,
                     empty,
