@@ -21,6 +21,22 @@ from app.session import load_case_schema
 from app.steps import registry
 
 CASE_FILES = sorted(p.name for p in CASES.glob("*.json") if p.name != "schema.json")
+COARSE_MM3 = 141.0
+SLOW_STEPS = ("maneuvers",)  # replayed whole by tests/test_evaluate.py (same session code)
+
+
+def replayable(case: dict) -> dict:
+    """The case as this suite replays it through the API: at the coarse element volume, up to
+    (not including) the maneuvers step, which ``glossplan evaluate``'s test runs in full."""
+    steps = []
+    for step in case["steps"]:
+        if step["step"] in SLOW_STEPS:
+            break
+        inputs = dict(step.get("inputs", {}))
+        if "element_volume_mm3" in inputs:
+            inputs["element_volume_mm3"] = max(inputs["element_volume_mm3"], COARSE_MM3)
+        steps.append({**step, "inputs": inputs})
+    return {**case, "steps": steps}
 
 
 def normalized(case: dict) -> list[dict]:
@@ -36,7 +52,7 @@ def replayed(server):  # noqa: F811
     url, _ = server
     out = {}
     for name in CASE_FILES:
-        case = json.loads((CASES / name).read_text())
+        case = replayable(json.loads((CASES / name).read_text()))
         session_id, c = Client(url).new_session()
         r = c.put(f"/api/sessions/{session_id}/plan", case)
         assert r.status == 202, r.body
