@@ -305,6 +305,7 @@ def suture(
             stop=stop_event,
             options=DynamicsOptions(dt=params.time_step, rtol=1e-2, max_iterations=15),
             device=device,
+            halvings=0,  # a stalled pull ends stage 1 and the knots close the rest (retries cost)
         )
         try:
             for state in _converged(states, stalls):
