@@ -68,6 +68,7 @@ import re
 import secrets
 import threading
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -133,6 +134,10 @@ def _digest(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
+_NO_DIGEST = "0" * 64
+"""Compared against when a session id is unknown, so that the work is the same."""
+
+
 def load_case_schema() -> dict:
     return json.loads(CASE_SCHEMA_PATH.read_text())
 
@@ -190,6 +195,17 @@ class SessionManager:
     before an idle session worker thread ends; ``max_cached_sessions``: how many sessions
     keep their step values (meshes) in memory; the least recently used others drop them and
     recompute them when next needed.
+
+    Sessions in memory: ``session_idle_s`` (default 600 s; None: never) is how long a session
+    may go unused before it is evicted from memory, ``max_live_sessions`` (default 256) how many
+    stay loaded at most (beyond it, the least recently used are evicted). Nothing is lost: the
+    plan and jobs are in the store, and the next :meth:`get` with the session's token loads it
+    again (its step values are recomputed when needed). A session is never evicted while it has
+    a queued or running job or an event subscriber (an open browser tab or event stream); and
+    while anything still holds an evicted :class:`Session` object, :meth:`get` returns that same
+    object, so one session never has two objects (or workers) in a process. A background thread
+    evicts idle sessions every ``min(session_idle_s / 4, 30)`` s; :meth:`evict_idle` does it at
+    once. ``clock`` (default ``time.monotonic``) tells the idle time.
     """
 
     def __init__(
@@ -199,15 +215,29 @@ class SessionManager:
         max_parallel: int | None = None,
         idle_timeout: float = 30.0,
         max_cached_sessions: int = 32,
+        session_idle_s: float | None = 600.0,
+        max_live_sessions: int = 256,
+        clock: Callable[[], float] = time.monotonic,
     ):
+        if session_idle_s is not None and not session_idle_s > 0:
+            raise ValueError(f"session_idle_s must be positive or None, got {session_idle_s}")
+        if int(max_live_sessions) < 1:
+            raise ValueError(f"max_live_sessions must be at least 1, got {max_live_sessions}")
         self.store = store
         self._max_cached = max(1, int(max_cached_sessions))
         self.steps = tuple(registry() if steps is None else steps)
         self.case_schema = load_case_schema()
         self._slots = threading.Semaphore(max_parallel or os.cpu_count() or 1)
         self._idle_timeout = idle_timeout
-        self._sessions: dict[str, Session] = {}
+        self._session_idle = session_idle_s
+        self._max_live = int(max_live_sessions)
+        self._clock = clock
+        self._sessions: dict[str, Session] = {}  # loaded: held here
+        self._alive: weakref.WeakValueDictionary[str, Session] = weakref.WeakValueDictionary()
         self._lock = threading.Lock()
+        self._closing = threading.Event()
+        if session_idle_s is not None:
+            _start_janitor(self, min(session_idle_s / 4, 30.0))
 
     def create(self) -> tuple[str, str]:
         """A new empty session: ``(session_id, token)``. Keep the token: it is the only way
@@ -218,27 +248,63 @@ class SessionManager:
 
     def get(self, session_id: str, token: str) -> Session:
         """The session, if ``token`` is its token; :class:`NotFound` otherwise (an unknown id
-        and a wrong token are indistinguishable)."""
+        and a wrong token are indistinguishable, also in time: the token is hashed and
+        compared in constant time either way). Loads an evicted session again."""
         not_found = NotFound(f"no session '{session_id}' for this token")
         if not isinstance(session_id, str) or not ID_RE.fullmatch(session_id):
             raise not_found
         if not isinstance(token, str) or not TOKEN_RE.fullmatch(token):
             raise not_found
+        digest = _digest(token)
         stored = self.store.token_sha256(session_id)
-        if stored is None or not hmac.compare_digest(stored, _digest(token)):
+        match = hmac.compare_digest(_NO_DIGEST if stored is None else stored, digest)
+        if stored is None or not match:
             raise not_found
         with self._lock:
-            session = self._sessions.get(session_id)
+            session = self._sessions.get(session_id) or self._alive.get(session_id)
             if session is None:
                 session = Session(self, session_id)
-                self._sessions[session_id] = session
-            return session
+                self._alive[session_id] = session
+            self._sessions[session_id] = session
+            session._last_used = self._clock()
+            over = len(self._sessions) > self._max_live
+        if over:
+            self._evict(over_cap_only=True, keep=session)
+        return session
+
+    @property
+    def loaded_session_ids(self) -> list[str]:
+        """The ids of the sessions held in memory now (for monitoring and tests)."""
+        with self._lock:
+            return list(self._sessions)
+
+    def evict_idle(self) -> list[str]:
+        """Evict the sessions unused for ``session_idle_s`` and the least recently used
+        beyond ``max_live_sessions`` (never a busy or subscribed one); returns their ids."""
+        return self._evict(over_cap_only=False)
+
+    def _evict(self, over_cap_only: bool, keep: Session | None = None) -> list[str]:
+        now = self._clock()
+        idle = self._session_idle
+        evicted = []
+        with self._lock:
+            oldest_first = sorted(self._sessions.values(), key=lambda s: s._last_used)
+            for s in oldest_first:
+                over_cap = len(self._sessions) > self._max_live
+                too_idle = not over_cap_only and idle is not None and now - s._last_used >= idle
+                if (over_cap or too_idle) and s is not keep and s._release():
+                    del self._sessions[s.id]
+                    evicted.append(s.id)
+        if evicted:
+            log.debug("evicted %d idle session(s) from memory", len(evicted))
+        return evicted
 
     def close(self, timeout: float | None = 5.0) -> None:
         """Stop every session worker (running jobs finish their current step or are left
         running in the store, to be reported interrupted on the next start)."""
+        self._closing.set()
         with self._lock:
-            sessions = list(self._sessions.values())
+            sessions = list({**self._alive, **self._sessions}.values())
         for s in sessions:
             s._worker.stop()
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -257,6 +323,26 @@ class SessionManager:
             s._drop_values()
 
 
+def _start_janitor(manager: SessionManager, interval: float) -> None:
+    """A daemon thread that calls ``manager.evict_idle()`` every ``interval`` s until the
+    manager closes or is garbage (it holds the manager only weakly)."""
+    ref = weakref.ref(manager)
+    closing = manager._closing
+
+    def run() -> None:
+        while not closing.wait(interval):
+            m = ref()
+            if m is None:
+                return
+            try:
+                m.evict_idle()
+            except Exception:  # noqa: BLE001 -- the janitor must outlive one bad sweep
+                log.exception("evicting idle sessions failed")
+            del m
+
+    threading.Thread(target=run, name="glossplan-session-janitor", daemon=True).start()
+
+
 class Session:
     """One plan and its jobs. Get it from :meth:`SessionManager.get`; see the module
     docstring for the API."""
@@ -268,7 +354,8 @@ class Session:
         self._spec_by_name = {s.name: s for s in self._steps}
         self._case_schema = manager.case_schema
         self._evict = manager._evict_values
-        self._last_used = time.monotonic()
+        self._clock = manager._clock
+        self._last_used = self._clock()
         self._lock = threading.RLock()
         self._records: list[StepRecord] = self._store.steps(session_id)
         self._values: list[Any] = []
@@ -292,7 +379,7 @@ class Session:
         (the last done step or None), ``next_step`` (or None when complete), ``plan_steps``
         (the full order), ``busy``, ``active_job`` and ``last_job`` (job dicts or None; a job
         whose process died reads ``interrupted``)."""
-        self._last_used = time.monotonic()
+        self._last_used = self._clock()
         with self._lock:
             records = list(self._records)
             active = self._active.to_dict() if self._active else None
@@ -366,7 +453,7 @@ class Session:
         wait = (not spec.heavy) if wait is None else wait
         if wait:
             self._refuse_wait_on_worker()
-        self._last_used = time.monotonic()
+        self._last_used = self._clock()
         with self._lock:
             self._check_idle()
             index = len(self._records)
@@ -384,7 +471,7 @@ class Session:
             record = StepRecord(name, normalized, spec.summarize(value))
 
             def commit() -> None:
-                self._store.commit_step(self.id, index, record, job.id)
+                self._store.commit_step(self.id, index, record, job.id, job.updated)
                 with self._lock:
                     self._records.append(record)
                     self._values = values + [value]
@@ -449,7 +536,7 @@ class Session:
                 values.append(value)
 
             def commit() -> None:
-                self._store.replace_plan(self.id, records, job.id)
+                self._store.replace_plan(self.id, records, job.id, job.updated)
                 with self._lock:
                     self._records = records
                     self._values = values
@@ -484,7 +571,7 @@ class Session:
     def values(self, upto: str | None = None) -> dict[str, Any]:
         """The values of the done steps (up to and including ``upto``), by step name, in plan
         order; missing ones are recomputed on the session worker."""
-        self._last_used = time.monotonic()
+        self._last_used = self._clock()
         with self._lock:
             names = [r.name for r in self._records]
             if upto is not None and upto not in names:
@@ -691,6 +778,17 @@ class Session:
         with self._lock:
             if self._active is None:
                 self._values = []
+
+    def _release(self) -> bool:
+        """Whether the session may leave memory now: no queued or running job (of any kind)
+        and no event subscriber; if so its cached values are dropped at once."""
+        with self._lock:
+            if self._active is not None or self._subscribers:
+                return False
+            if any(not job.finished for job in self._jobs.values()):
+                return False
+            self._values = []
+            return True
 
     def _persist_job(self, job: Job) -> None:
         if job.kind != "restore":

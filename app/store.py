@@ -190,9 +190,17 @@ class Store:
             ).fetchall()
         return [StepRecord(n, json.loads(i), json.loads(s)) for n, i, s in rows]
 
-    def commit_step(self, session_id: str, index: int, record: StepRecord, job_id: str) -> None:
-        """Save plan step ``index`` and mark its job done, atomically."""
-        now = time.time()
+    def commit_step(
+        self,
+        session_id: str,
+        index: int,
+        record: StepRecord,
+        job_id: str,
+        now: float | None = None,
+    ) -> None:
+        """Save plan step ``index`` and mark its job done (at Unix time ``now``, default: now),
+        atomically."""
+        now = time.time() if now is None else now
         with self._lock, self._transaction() as c:
             c.execute(
                 "INSERT INTO steps(session_id, idx, name, inputs, summary, job_id, created) "
@@ -207,11 +215,17 @@ class Store:
                     now,
                 ),
             )
-            c.execute("UPDATE jobs SET status='done', updated=? WHERE id=?", (now, job_id))
+            c.execute(
+                "UPDATE jobs SET status='done', message='done', updated=? WHERE id=?",
+                (now, job_id),
+            )
 
-    def replace_plan(self, session_id: str, records: list[StepRecord], job_id: str) -> None:
-        """Replace the whole plan and mark the replay job done, atomically."""
-        now = time.time()
+    def replace_plan(
+        self, session_id: str, records: list[StepRecord], job_id: str, now: float | None = None
+    ) -> None:
+        """Replace the whole plan and mark the replay job done (at Unix time ``now``, default:
+        now), atomically."""
+        now = time.time() if now is None else now
         with self._lock, self._transaction() as c:
             c.execute("DELETE FROM steps WHERE session_id=?", (session_id,))
             c.executemany(
@@ -222,7 +236,10 @@ class Store:
                     for i, r in enumerate(records)
                 ],
             )
-            c.execute("UPDATE jobs SET status='done', updated=? WHERE id=?", (now, job_id))
+            c.execute(
+                "UPDATE jobs SET status='done', message='done', updated=? WHERE id=?",
+                (now, job_id),
+            )
 
     def delete_step(self, session_id: str, index: int) -> None:
         """Remove plan step ``index`` (the last one: undo)."""

@@ -87,14 +87,15 @@ class Job:
 
     def finish_done(self, commit: Callable[[], None]) -> None:
         """Run ``commit`` and mark the job done, unless a cancel was requested (then raise
-        :class:`Cancelled` and commit nothing)."""
+        :class:`Cancelled` and commit nothing). ``updated`` is set before ``commit`` runs, so
+        that the commit can store the very time the job reports."""
         with self._lock:
             if self.cancel_requested:
                 raise Cancelled
+            self.updated = time.time()
             commit()
             self.status = "done"
             self.progress = 1.0
-            self.updated = time.time()
 
 
 class Progress:
