@@ -6,7 +6,8 @@ request)::
     DATA_DIR/glossplan.sqlite3      the database (WAL journal: -wal and -shm files beside it)
     DATA_DIR/server.lock            held (flock) by the one process that uses the directory
     DATA_DIR/scratch/               temporary files of exporters that can only write files
-                                    (emptied when a store opens)
+                                    (emptied when a store opens; must be a real directory:
+                                    a link there is refused, never followed)
 
 Tables:
 
@@ -117,6 +118,14 @@ class Store:
         self.data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
         try:
             self.data_dir.mkdir(parents=True, exist_ok=True)
+            if self.scratch_dir.is_symlink() or (
+                self.scratch_dir.exists() and not self.scratch_dir.is_dir()
+            ):
+                raise StoreError(
+                    f"cannot use data directory {self.data_dir}: {self.scratch_dir} must be a "
+                    "plain directory (it is emptied on every start), not a link or a file; "
+                    "remove it"
+                )
             self.scratch_dir.mkdir(exist_ok=True)
             self._lock_file = open(self.data_dir / LOCK_NAME, "a+")  # noqa: SIM115
         except OSError as exc:
@@ -129,7 +138,10 @@ class Store:
                 f"data directory {self.data_dir} is in use by another glossplan process"
             ) from None
         for leftover in self.scratch_dir.iterdir():  # from a process that died mid-export
-            shutil.rmtree(leftover, ignore_errors=True)
+            if leftover.is_dir() and not leftover.is_symlink():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                leftover.unlink(missing_ok=True)  # a link goes, never what it points to
         self._lock = threading.Lock()
         self._conn = sqlite3.connect(
             self.data_dir / DB_NAME, check_same_thread=False, isolation_level=None
