@@ -6,15 +6,22 @@ table and from the step registry, so it describes exactly what is served. Sessio
 of another token answers 404, like one that does not exist.
 
 Errors are JSON ``{"error": {"code": ..., "message": ...}}`` with a 4xx status for anything the
-client can fix: 400 ``bad_json``/``bad_request``, 401 ``unauthorized``, 404 ``not_found``/
-``unknown_route``/``unknown_step``, 405 ``method_not_allowed``, 409 ``busy``/
+client can fix: 400 ``bad_json``/``bad_request``/``bad_host``, 401 ``unauthorized``, 404
+``not_found``/``unknown_route``/``unknown_step``, 405 ``method_not_allowed``, 409 ``busy``/
 ``step_out_of_order``/``nothing_to_undo``/``job_finished``, 411 ``length_required``, 413
-``body_too_large``, 415 ``unsupported_media_type``, 422 ``invalid_input``. A refused request
-changes nothing.
+``body_too_large``, 415 ``unsupported_media_type``, 421 ``bad_host``, 422 ``invalid_input``. A
+refused request changes nothing.
 
 No request string is ever used to build a file path: ids and names are matched against
 fixed patterns and looked up in the session and the step registry, and every response body is
-built in memory.
+built in memory. The request path is never percent-decoded or normalised (``%2e%2e`` and
+``..`` are literal characters that no route matches).
+
+DNS rebinding: a request is served only if its ``Host`` (or an absolute-form target's
+authority) names this server with its port: ``localhost``, ``127.0.0.1``, ``[::1]`` or the
+address it is bound to (bound to all interfaces: also this machine's host name and any IP
+address). Any other host name answers 421 ``bad_host``, a missing or repeated ``Host`` 400
+``bad_host``.
 
 Server-sent events (``text/event-stream``): each event is ``event: <type>`` plus
 ``data: <json>``; types ``state`` (first event of a session stream), ``job``, ``frame`` and
@@ -23,10 +30,12 @@ Server-sent events (``text/event-stream``): each event is ``event: <type>`` plus
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import queue
 import re
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,6 +56,10 @@ SSE_KEEPALIVE_S = 10.0
 SSE_QUEUE_LIMIT = 512
 STEP_PATTERN = r"[a-z][a-z0-9_]{0,63}"
 FORMAT_PATTERN = r"[a-z0-9]{1,8}"
+LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "[::1]")
+"""Host names always accepted (with the server's port)."""
+WILDCARD_ADDRESSES = ("", "0.0.0.0", "::")
+HOST_RE = re.compile(r"(?P<name>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+)(?::(?P<port>[0-9]{1,5}))?")
 
 
 class ApiError(SessionError):
@@ -297,6 +310,15 @@ class ApiServer(ThreadingHTTPServer):
         self.sse_keepalive = sse_keepalive
         self.stopping = threading.Event()
         super().__init__(address, ApiHandler)
+        self.host_names, self.any_ip_host = accepted_hosts(address[0])
+
+    def accepts_host(self, authority: str) -> bool:
+        """Whether a ``Host`` value (``name[:port]``, port 80 if none) names this server."""
+        m = HOST_RE.fullmatch(authority)
+        if m is None or int(m["port"] or 80) != self.server_address[1]:
+            return False
+        name = m["name"].lower()
+        return name in self.host_names or (self.any_ip_host and _is_ip(name))
 
     @property
     def url(self) -> str:
@@ -335,7 +357,7 @@ class ApiHandler(BaseHTTPRequestHandler):
     def _dispatch(self, method: str) -> None:
         self._body_read = False
         try:
-            path = urlsplit(self.path).path
+            path = self._target_path()
             route, params = self._match(method, path)
             session = self._session(params["session_id"]) if route.auth else None
             body = self._read_body(route.body is not None)
@@ -347,6 +369,43 @@ class ApiHandler(BaseHTTPRequestHandler):
         except Exception:  # noqa: BLE001 -- answer 500 rather than drop the connection
             log.exception("internal error on %s %s", method, self.path)
             self._error(500, "internal", "internal server error")
+
+    def _target_path(self) -> str:
+        """The path of the request target (never decoded), once its host is checked: an
+        origin-form target (``/path?query``) against the ``Host`` header, an absolute-form one
+        (``http://host:port/path``) against its authority."""
+        target = self.path
+        if target.startswith("/"):
+            hosts = self.headers.get_all("Host") or []
+            if len(hosts) != 1:
+                raise ApiError(
+                    400,
+                    "bad_host",
+                    f"a request needs exactly one Host header, got {len(hosts)}",
+                )
+            self._check_host(hosts[0].strip())
+            return target.partition("?")[0].partition("#")[0]
+        parts = urlsplit(target)
+        if parts.scheme.lower() == "http" and parts.netloc:
+            self._check_host(parts.netloc)
+            return parts.path or "/"
+        raise ApiError(
+            400,
+            "bad_request",
+            f"the request target must be a path starting with '/' (or an http:// URL of this "
+            f"server), not {target[:80]!r}",
+        )
+
+    def _check_host(self, authority: str) -> None:
+        if not self.server.accepts_host(authority):
+            port = self.server.server_address[1]
+            names = ", ".join(f"{n}:{port}" for n in sorted(self.server.host_names))
+            raise ApiError(
+                421,
+                "bad_host",
+                f"host {authority[:100]!r} is not this server (use {names}); requests for "
+                "other host names are refused to block DNS rebinding",
+            )
 
     def _match(self, method: str, path: str) -> tuple[Route, dict]:
         allowed = []
@@ -668,6 +727,28 @@ class ApiHandler(BaseHTTPRequestHandler):
         data = json.dumps(event, allow_nan=False)
         self.wfile.write(f"event: {event['type']}\ndata: {data}\n\n".encode())
         self.wfile.flush()
+
+
+def accepted_hosts(bound: str) -> tuple[frozenset[str], bool]:
+    """The host names (lower case; IPv6 in brackets) a server bound to address ``bound``
+    answers to, and whether it answers to any IP address too (bound to all interfaces:
+    an IP address in ``Host`` cannot be rebound to another server, only a name can)."""
+    names = set(LOOPBACK_HOSTS)
+    wildcard = bound in WILDCARD_ADDRESSES
+    if wildcard:
+        names.update(n.lower() for n in (socket.gethostname(), socket.getfqdn()) if n)
+    else:
+        name = bound.lower()
+        names.add(f"[{name}]" if ":" in name else name)
+    return frozenset(names), wildcard
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name[1:-1] if name.startswith("[") else name)
+    except ValueError:
+        return False
+    return True
 
 
 def _reject_constant(name: str):

@@ -129,6 +129,45 @@ CASES = [
      422, "invalid_input", "element_volume_mm3"),
     ("case with unknown field", "preop", "PUT", S + "/plan", {**CASE, "surgeon": "x"}, None,
      {}, 422, "invalid_input", "surgeon"),
+    # DNS rebinding: only this server's own host names, with its port ({port})
+    ("rebound host name", "preop", "GET", S, None, None, {"Host": "evil.example:{port}"}, 421,
+     "bad_host", "evil.example"),
+    ("rebound host name on a step", "preop", "POST", S + "/steps/delineation",
+     {"points_mm": CHAIN}, None, {"Host": "evil.example:{port}"}, 421, "bad_host",
+     "DNS rebinding"),
+    ("rebound host creating a session", "preop", "POST", "/api/sessions", None, None,
+     {"Host": "evil.example:{port}"}, 421, "bad_host", "evil.example"),
+    ("loopback name with another port", "preop", "GET", S, None, None,
+     {"Host": "localhost:1"}, 421, "bad_host", "localhost:1"),
+    ("loopback address without its port", "preop", "GET", S, None, None,
+     {"Host": "127.0.0.1"}, 421, "bad_host", "127.0.0.1"),
+    ("host with user info", "preop", "GET", S, None, None,
+     {"Host": "127.0.0.1:{port}@evil.example"}, 421, "bad_host", "evil.example"),
+    ("empty host", "preop", "GET", S, None, None, {"Host": ""}, 421, "bad_host", "not this"),
+    ("absolute-form target of another host", "preop", "GET",
+     "http://evil.example:{port}" + S, None, None, {}, 421, "bad_host", "evil.example"),
+    ("absolute-form target of this host", "preop", "GET",
+     "http://127.0.0.1:{port}" + S + "/nothing", None, None, {}, 404, "unknown_route",
+     "/nothing"),
+    ("file URL as target", "preop", "GET", "file:///etc/passwd", None, None, {}, 400,
+     "bad_request", "request target"),
+    # no request reaches a file: paths are never decoded, only matched
+    ("encoded dot segments", "preop", "GET", "/api/sessions/%2e%2e/%2e%2e/glossplan.sqlite3",
+     None, None, {}, 404, "unknown_route", "%2e%2e"),
+    ("double-encoded traversal in export", "preop", "GET",
+     S + "/exports/preop/%252e%252e%252fglossplan.sqlite3", None, None, {}, 404,
+     "unknown_route", ""),
+    ("backslash traversal in export", "preop", "GET",
+     S + "/exports/preop\\..\\..\\glossplan.sqlite3", None, None, {}, 404, "unknown_route",
+     ""),
+    ("absolute path", "preop", "GET", "/etc/passwd", None, None, {}, 404, "unknown_route",
+     "/etc/passwd"),
+    ("absolute path in export", "preop", "GET", S + "/exports//etc/passwd.stl", None, None,
+     {}, 404, "unknown_route", ""),
+    ("NUL byte in export", "preop", "GET", S + "/exports/preop/surface%00.stl", None, None,
+     {}, 404, "unknown_route", ""),
+    ("data dir file as a route", "preop", "GET", "/glossplan.sqlite3", None, None, {}, 404,
+     "unknown_route", ""),
 ]
 # fmt: on
 
@@ -149,9 +188,10 @@ def test_bad_request(
 ):
     session_id, c = sessions[session]
     before = _snapshot(c, session_id)
-    h = {k: v for k, v in headers.items() if v is not None}
+    h = {k: v.replace("{port}", str(c.port)) for k, v in headers.items() if v is not None}
     client = Client(f"http://{c.host}:{c.port}", None if "Authorization" in headers else c.token)
-    r = client.request(method, path.replace("{id}", session_id), body, headers=h, raw=raw)
+    path = path.replace("{id}", session_id).replace("{port}", str(c.port))
+    r = client.request(method, path, body, headers=h, raw=raw)
     assert r.status == status, (r.status, r.body)
     assert r.headers["Content-Type"] == "application/json"
     error = r.json()["error"]
@@ -218,7 +258,7 @@ def test_invalid_content_length_is_a_400(sessions):
             c,
             (
                 f"POST /api/sessions/{session_id}/steps/delineation HTTP/1.1\r\n"
-                f"Host: x\r\nAuthorization: Bearer {c.token}\r\n".encode()
+                f"Host: {c.host}:{c.port}\r\nAuthorization: Bearer {c.token}\r\n".encode()
                 + b"Content-Length: "
                 + value
                 + b"\r\n\r\n{}"
