@@ -17,6 +17,19 @@ def test_port_out_of_range_is_refused(tmp_path, capsys):
     assert "0..65535" in capsys.readouterr().err
 
 
+def test_bad_session_limits_are_refused(tmp_path, capsys):
+    for args, words in (
+        (["--session-idle", "0"], "--session-idle"),
+        (["--session-idle", "nan"], "--session-idle"),
+        (["--session-idle", "inf"], "--session-idle"),
+        (["--max-sessions", "0"], "--max-sessions"),
+    ):
+        assert main(["serve", "--api-port", "0", "--data-dir", str(tmp_path), *args]) == 2
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err
+    assert not (tmp_path / "glossplan.sqlite3").exists()  # refused before the store opened
+
+
 def test_data_dir_in_use_is_refused(tmp_path, capsys):
     store = Store(tmp_path)
     try:

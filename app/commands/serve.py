@@ -63,6 +63,22 @@ def add_parser(sub) -> None:
         metavar="DIR",
         help="where sessions and plans are stored (default: the user data dir)",
     )
+    p.add_argument(
+        "--session-idle",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="a session unused this long leaves memory (its plan stays saved and is loaded "
+        "again on its next request), s (default 600)",
+    )
+    p.add_argument(
+        "--max-sessions",
+        type=int,
+        default=256,
+        metavar="N",
+        help="most sessions kept in memory; beyond it the least recently used idle ones "
+        "leave it (default 256)",
+    )
     p.set_defaults(run=run)
 
 
@@ -76,11 +92,19 @@ def run(args) -> int:
             raise CliError(f"--{name.replace('_', '-')} must be in 0..65535, got {value}")
     if args.port == args.api_port and args.port != 0:
         raise CliError(f"--port and --api-port must differ (both {args.port})")
+    if not args.session_idle > 0 or args.session_idle == float("inf"):
+        raise CliError(
+            f"--session-idle must be a positive number of seconds, got {args.session_idle}"
+        )
+    if args.max_sessions < 1:
+        raise CliError(f"--max-sessions must be at least 1, got {args.max_sessions}")
     try:
         store = Store(args.data_dir)
     except StoreError as exc:
         raise CliError(str(exc)) from None
-    manager = SessionManager(store)
+    manager = SessionManager(
+        store, session_idle_s=args.session_idle, max_live_sessions=args.max_sessions
+    )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     services: list[Service] = []
