@@ -273,6 +273,9 @@ def stream_two_frames(view) -> dict:
     for step, t in enumerate((0.0, 0.5)):
         moved = np.array(vm.surface_vertices, dtype=float)
         pulled = points + t * (targets - points)
+        r = targets - pulled  # the suture's force law: 0.3 N far away, decaying within 1 mm
+        d = np.linalg.norm(r, axis=1, keepdims=True)
+        forces = 0.3 * -np.expm1(-d / 1e-3) * r / np.where(d > 0, d, 1.0)
         moved[np.argmin(np.linalg.norm(moved[:, None] - points[None], axis=2), axis=0)] = pulled
         frame = frame_event(
             SimpleNamespace(
@@ -282,6 +285,7 @@ def stream_two_frames(view) -> dict:
                 progress=0.5,
                 surface_vertices=moved,
                 force_points=pulled,
+                force_vectors=forces,
                 targets=targets,
                 knots=np.zeros((0, 2, 3)),
                 max_target_distance=float(np.abs(side).max() * (1 - t)),

@@ -1,7 +1,8 @@
 """Plan step ``suture``: close the wound of the resection (:func:`sim.suture.stream.suture`):
 point forces pull the walls to the virtual plane, virtual knots tie the edges, the tissue
 settles under gravity and the remaining hole is closed. Runs as a job (heavy) and streams one
-frame per simulation step: the embedded surface's vertices (mm), so a browser can watch."""
+frame per simulation step (:func:`frame_event`): the embedded surface's vertices, the point
+forces and their targets (paper Figure 6) and the knots, in mm and N, so a browser can watch."""
 
 from __future__ import annotations
 
@@ -63,7 +64,9 @@ INPUT_SCHEMA = {
 }
 
 FRAME_DECIMALS = 3
-"""Frame vertices are sent in mm rounded to this many decimals (1 um)."""
+"""Frame positions are sent in mm rounded to this many decimals (1 um)."""
+FORCE_DECIMALS = 6
+"""Frame forces are sent in N rounded to this many decimals (1 uN)."""
 
 
 def params_of(inputs: dict):
@@ -79,8 +82,14 @@ def params_of(inputs: dict):
 
 
 def frame_event(frame, faces: np.ndarray | None) -> dict:
-    """A :class:`sim.suture.stream.SutureFrame` as a JSON-able frame (mm); the surface's
-    ``faces`` are included when given (the first frame)."""
+    """A :class:`sim.suture.stream.SutureFrame` as a JSON-able frame; the surface's ``faces``
+    are included when given (the first frame).
+
+    Keys: ``stage`` ("pull" or "settle"), ``step``, ``time_s``, ``progress`` (0..1),
+    ``max_target_distance_mm``, ``surface_vertices_mm`` (V, 3), ``force_points_mm`` (P, 3)
+    where the point forces act, ``forces_n`` (P, 3) their vectors in N, ``targets_mm`` (P, 3)
+    the point each one pulls towards (P = 0 while settling: the forces are released),
+    ``knots_mm`` (K, 2, 3) the ends of each knot (K = 0 while pulling)."""
     out = {
         "stage": frame.stage,
         "step": int(frame.step),
@@ -89,6 +98,7 @@ def frame_event(frame, faces: np.ndarray | None) -> dict:
         "max_target_distance_mm": float(frame.max_target_distance / MM),
         "surface_vertices_mm": np.round(frame.surface_vertices / MM, FRAME_DECIMALS).tolist(),
         "force_points_mm": np.round(frame.force_points / MM, FRAME_DECIMALS).tolist(),
+        "forces_n": np.round(frame.force_vectors, FORCE_DECIMALS).tolist(),
         "targets_mm": np.round(frame.targets / MM, FRAME_DECIMALS).tolist(),
         "knots_mm": np.round(frame.knots / MM, FRAME_DECIMALS).tolist(),
     }

@@ -19,9 +19,11 @@ them.
 
 from __future__ import annotations
 
+import ast
 import io
 import json
 import logging
+import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -70,6 +72,8 @@ TONGUES = (
 )
 """Every tongue surface node (the opacity slider applies to all)."""
 FE_MESHES = ("/preop/fe_mesh", "/postop/resected/fe_mesh", "/postop/model/fe_mesh")
+FORCE_ARROW_MM = 6.0
+"""Drawn length of the largest point force of a suture's first frame, mm."""
 
 
 def _no_progress(fraction: float, message: str = "", frame: dict | None = None) -> None:
@@ -102,9 +106,14 @@ class TabView:
         self.volume = None
         """The selection and resection volume on show (preview or recorded), or None."""
         self.draft_error: str | None = None
+        self.maneuver_inputs: dict = {}
+        """Inputs of the ``maneuvers`` step that "Run maneuvers" records ({}: the paper's six
+        maneuvers on the post-op model and six fibrosis variants)."""
         self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
         self._frame_faces: np.ndarray | None = None
+        self._force_mm_per_n: float | None = None
+        """Arrow length (mm) per newton of the suture being streamed."""
         self._state: dict | None = None
         self._dragging = False
         self._actions = count()
@@ -195,9 +204,13 @@ class TabView:
             p.progress.visible = False
             p.progress_label.content = f"**{label}** · {status}"
             if status == "failed":
-                self.notify(f"{label} failed", job["error"] or "failed")
+                spec = self.specs.get(job["step"] or "")
+                title = spec.title if spec is not None else label.capitalize()
+                self.notify(f"{title} failed", readable_error(job["error"]))
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
+            if job["step"] == "suture":
+                self._force_mm_per_n = None  # the next suture scales its arrows afresh
             if status != "done" and job["step"] == "suture":
                 self.scene.remove_by_name("/postop/suture")
                 self._show_latest_postop()
@@ -465,6 +478,9 @@ class TabView:
         s, p = self.scene, self.panel
         vm = value.voxel
         self.frame_bounds = value.surface.bounds
+        recorded = f"{inputs.get('element_volume_mm3', vm.element_volume / MM**3):g}"
+        if recorded in p.element_volume.options:  # e.g. a loaded plan's element size
+            p.element_volume.value = recorded
         with self.client.atomic():
             tongue = draw.draw_surface(
                 s,
@@ -565,16 +581,23 @@ class TabView:
         self.panel.outcome_info.content = ""
 
     def _draw_frame(self, frame: dict) -> None:
-        """One streamed suturing frame: the deforming surface, the point forces as arrows
-        from each point towards its target, the targets as dots, the knots as segments."""
+        """One streamed suturing frame (paper Figure 6): the deforming surface, each point
+        force as an arrow from where it acts along its force vector (drawn
+        ``self._force_mm_per_n`` mm per newton: the largest force of the suture's first frame
+        is :data:`FORCE_ARROW_MM` long, so the arrows shrink as the forces decay near their
+        targets), the targets as dots, the knots as segments."""
         s = self.scene
         faces = self._frame_faces
         if faces is None:
             return
         vertices = np.asarray(frame["surface_vertices_mm"], dtype=np.float32)
-        points = np.asarray(frame["force_points_mm"], dtype=np.float32).reshape(-1, 3)
-        targets = np.asarray(frame["targets_mm"], dtype=np.float32).reshape(-1, 3)
+        points = np.asarray(frame["force_points_mm"], dtype=float).reshape(-1, 3) * MM
+        forces = np.asarray(frame["forces_n"], dtype=float).reshape(-1, 3)
+        targets = np.asarray(frame["targets_mm"], dtype=float).reshape(-1, 3) * MM
         knots = np.asarray(frame["knots_mm"], dtype=np.float32).reshape(-1, 2, 3)
+        if len(forces) and self._force_mm_per_n is None:
+            largest = float(np.linalg.norm(forces, axis=1).max())
+            self._force_mm_per_n = FORCE_ARROW_MM / largest if largest > 0 else 0.0
         with self.client.atomic():
             handle = s.get_handle_by_name("/postop/suture/tongue")
             if handle is not None and len(handle.vertices) == len(vertices):
@@ -585,16 +608,13 @@ class TabView:
                 self._show_latest_postop()
                 self._apply_opacity()
             if len(points):
-                s.add_arrows(
-                    "/postop/suture/forces",
-                    np.stack([points, targets], axis=1),
-                    draw.FORCE,
-                    shaft_radius=0.12,
-                    head_radius=0.35,
-                    head_length=0.7,
-                )
-                draw.draw_points(
-                    s, "/postop/suture/targets", targets * MM, draw.TARGET, size_mm=0.8
+                draw.draw_forces(
+                    s,
+                    "/postop/suture",
+                    points,
+                    forces,
+                    targets,
+                    mm_per_newton=self._force_mm_per_n or 0.0,
                 )
             else:
                 s.remove_by_name("/postop/suture/forces")
@@ -607,10 +627,13 @@ class TabView:
                     thickness=3.0,
                     thickness_units="screen",
                 )
+        force = ""
+        if len(forces):
+            force = f" · largest force {np.linalg.norm(forces, axis=1).max():.3f} N"
         self.panel.outcome_info.content = (
             f"Suturing · {'pulling' if frame['stage'] == 'pull' else 'settling'} · step "
             f"{frame['step'] + 1} · farthest point {frame['max_target_distance_mm']:.2f} mm "
-            "from its target"
+            f"from its target{force}"
         )
 
     def draw_suture(self, result, inputs: dict) -> None:
@@ -630,24 +653,26 @@ class TabView:
         self.scene.remove_by_name("/postop/suture")
 
     def draw_postop(self, model, inputs: dict) -> None:
-        from app.steps.postop import fibrosis_faces
-
+        """The post-op model: its surface, its fibrotic elements as grey cubes (paper
+        Figure 9; the inner ones show through a translucent tongue) and its FE mesh. The
+        fibrosis controls show the recorded values."""
         s, p = self.scene, self.panel
         vm = model.voxel
         p.fibrosis_extent_mm.value = float(inputs["fibrosis_extent_mm"])
         factor = f"{inputs['fibrosis_factor']:g}"
-        if factor in p.fibrosis_stiffness.options:
-            p.fibrosis_stiffness.value = factor
+        if factor not in p.fibrosis_stiffness.options:  # a loaded plan's own factor
+            p.fibrosis_stiffness.options = sorted(
+                (*p.fibrosis_stiffness.options, factor), key=float
+            )
+        p.fibrosis_stiffness.value = factor
         with self.client.atomic():
             s.add_frame("/postop/model", show_axes=False)
             draw.draw_surface(s, "/postop/model/tongue", vm.surface_vertices, vm.surface_faces)
-            draw.draw_selection(
+            draw.draw_fibrosis(
                 s,
                 "/postop/model/fibrosis",
-                vm.surface_vertices,
-                vm.surface_faces,
-                fibrosis_faces(model),
-                color=draw.FIBROSIS,
+                vm.mesh.centroids()[np.asarray(model.fibrosis, dtype=bool)],
+                vm.spacing,
             )
             draw.draw_fe_mesh(
                 s,
@@ -807,7 +832,8 @@ class TabView:
         @p.run_maneuvers.on_click
         def _(_event) -> None:
             self.act(
-                "run the maneuvers", lambda: self.session.run_step("maneuvers", {}, wait=False)
+                "run the maneuvers",
+                lambda: self.session.run_step("maneuvers", self.maneuver_inputs, wait=False),
             )
 
         @p.undo_step.on_click
@@ -893,10 +919,13 @@ class TabView:
     def _rebuild_preop(self) -> None:
         volume = float(self.panel.element_volume.value)
         state = self.session.state()
-        if [st["step"] for st in state["steps"]] != ["preop"]:
+        steps = state["steps"]
+        if steps and steps[0]["inputs"].get("element_volume_mm3") == volume:
+            return  # the model has this element size (the dropdown shows the recorded one)
+        if state["busy"]:
+            raise ValueError("wait for the running step, then choose the element size again")
+        if [st["step"] for st in steps] != ["preop"]:
             raise ValueError("undo back to the pre-op model to change the element size")
-        if state["steps"][0]["inputs"].get("element_volume_mm3") == volume:
-            return
         self.session.undo()
         self.session.run_step("preop", {"element_volume_mm3": volume}, wait=False)
 
@@ -960,6 +989,29 @@ DRAWERS: dict[str, StepDrawer] = {
     "postop": StepDrawer(TabView.draw_postop, TabView.clear_postop),
     "maneuvers": StepDrawer(TabView.draw_maneuvers, TabView.clear_maneuvers),
 }
+
+
+_INTERNAL = re.compile(r"^internal error: (\w+)\((.*)\)$", re.DOTALL)
+
+
+def readable_error(error: str | None) -> str:
+    """A failed job's error as a notification says it: the message itself, and for an
+    unexpected error (the worker reports ``internal error: Name('message')``) the message
+    with its kind, pointing to the server log; never a traceback."""
+    if not error or not error.strip():
+        return "the step failed without a message; see the server log"
+    match = _INTERNAL.match(error.strip())
+    if match is None:
+        return error.strip()
+    kind, args = match.groups()
+    try:
+        message = ast.literal_eval(args) if args else ""
+    except (ValueError, SyntaxError):
+        message = args
+    if isinstance(message, tuple):
+        message = "; ".join(str(m) for m in message)
+    message = " ".join(str(message).split())
+    return f"{message or 'unexpected error'} ({kind}; details in the server log)"
 
 
 def travel_table(distances: dict[str, dict[str, float]]) -> str:

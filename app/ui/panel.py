@@ -142,15 +142,24 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         progress = gui.add_progress_bar(0.0, visible=False, animated=True)
         outcome_info = gui.add_markdown("")
 
-    with gui.add_folder("Fibrosis", expand_by_default=False):
+    with gui.add_folder("Fibrosis"):
         fibrosis_extent_mm = gui.add_slider(
-            "Extent (mm)", 0.0, 20.0, 0.5, 7.0, marks=((7.0, "7"), (14.0, "14"))
+            "Extent (mm)",
+            0.0,
+            20.0,
+            0.5,
+            7.0,
+            marks=((7.0, "7"), (14.0, "14")),
+            hint="elements within this distance of the sutured wound are scar tissue (grey)",
         )
         fibrosis_stiffness = gui.add_dropdown(
-            "Stiffness factor", ("1", "6", "12", "24"), initial_value="6"
+            "Stiffness factor",
+            ("1", "6", "12", "24"),
+            initial_value="6",
+            hint="stiffness of scar tissue relative to healthy tissue",
         )
 
-    with gui.add_folder("Outcome", expand_by_default=False):
+    with gui.add_folder("Outcome"):
         run_maneuvers = gui.add_button("Run maneuvers", icon=viser.Icon.PLAYER_PLAY)
         chart = gui.add_image(np.full((8, 8, 3), 255, np.uint8), visible=False)
         table = gui.add_markdown("")

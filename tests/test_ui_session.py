@@ -1,0 +1,351 @@
+"""The planner UI's session code on real data (the patient case at 141 mm^3), without a browser:
+a headless viser client (a websocket speaking viser's protocol) connects, so the tab is a real
+:class:`app.ui.app.TabView` on a real viser client, and the test presses the panel's buttons
+and sets its controls by the messages a browser sends. It asserts what is drawn: the streamed
+suture (forces as arrows pointing at their targets, the targets as dots), the post-op surface
+and its grey fibrotic elements (one per flagged element), pre-op and post-op side by side or
+toggled, the maneuvers' progress, chart and table, the downloads, and readable notifications
+for refused actions and failed jobs."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import viser
+from viser import _messages
+
+from app.evaluate import load_case, with_element_volume
+from app.session import SessionManager
+from app.store import Store
+from app.ui import scene as draw
+from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui
+
+CASE = with_element_volume(
+    load_case(Path(__file__).resolve().parents[1] / "cases" / "patient_t1_right.json"), 141.0
+)
+UP_TO_RESECTION = {**CASE, "steps": CASE["steps"][:4]}
+MANEUVERS = {
+    "maneuvers": [{"name": "left", "tip_displacement_mm": [0.0, -8.0, 0.0]}],
+    "fibrosis_variants": [{"extent_mm": 7.0, "factor": 6.0}],
+}
+TIMEOUT = 240.0
+
+
+def wait_for(condition, what: str, timeout: float = TIMEOUT):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)
+    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+class HeadlessClient:
+    """A viser client without a browser: it opens viser's websocket, reports a camera (viser
+    counts a client as connected from then on) and sends GUI updates as the browser's panel
+    does; what the server sends is read and dropped."""
+
+    def __init__(self, port: int):
+        import websocket
+
+        self.ws = websocket.create_connection(
+            f"ws://127.0.0.1:{port}/", subprotocols=[f"viser-v{viser.__version__}"], timeout=30
+        )
+        threading.Thread(target=self._drain, daemon=True).start()
+        self.send(
+            _messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0),
+                position=(0.0, -200.0, 100.0),
+                fov=0.9,
+                near=0.01,
+                far=1000.0,
+                image_height=800,
+                image_width=1280,
+                look_at=(80.0, 0.0, 80.0),
+                up_direction=(0.0, 0.0, 1.0),
+            )
+        )
+
+    def send(self, message) -> None:
+        self.ws.send_binary(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+    def click(self, button) -> None:
+        assert not button.disabled, f"'{button.label}' is disabled: {button.hint}"
+        self.send(_messages.GuiUpdateMessage(button._impl.uuid, {"value": True}))
+
+    def set(self, control, value) -> None:
+        self.send(_messages.GuiUpdateMessage(control._impl.uuid, {"value": value}))
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                self.ws.recv()
+        except Exception:  # noqa: BLE001 -- the connection closed
+            return
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+@pytest.fixture(scope="module")
+def tab(tmp_path_factory):
+    """A tab whose session holds the patient case up to the resection (141 mm^3); every
+    notification, file download and session event of the tab is recorded."""
+    store = Store(tmp_path_factory.mktemp("data"))
+    manager = SessionManager(store)
+    server = start_ui(manager, "127.0.0.1", 0)
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(server.tabs.values()), None), "the tab", 30)
+        notes, files, events = [], {}, []
+        add_notification = view.client.add_notification
+
+        def notification(title, body, **kwargs):
+            notes.append((title, body))
+            return add_notification(title, body, **kwargs)
+
+        view.client.add_notification = notification
+        view.client.send_file_download = lambda name, data, **kw: files.__setitem__(name, data)
+        view.session.subscribe(events.append)
+        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
+        case = json.dumps(UP_TO_RESECTION).encode()
+        view.act("load the plan", lambda: view._load_plan("case.json", case))
+        wait_for(lambda: "resection" in view.drawn, "the loaded plan")
+        assert view.painter.idle(30)
+        yield view, client, notes, files, events
+    finally:
+        client.close()
+        server.stop()
+        manager.close()
+        store.close()
+
+
+def idle(view) -> None:
+    assert view.painter.idle(30)
+
+
+def test_loaded_plan_shows_its_element_size(tab):
+    view, _, _, _, _ = tab
+    assert view.panel.element_volume.value == "141"
+    assert view.session.value("preop").voxel.element_volume == pytest.approx(141e-9)
+
+
+def test_suture_streams_forces_towards_targets(tab):
+    """While the suture runs, each frame's point forces are arrows from where they act along
+    the force, pointing at their targets (drawn as dots); the force law makes an arrow's
+    length proportional to 1 - exp(-d / l) at distance d from its target."""
+    view, client, notes, _, events = tab
+    client.click(view.panel.suture)
+    forces = wait_for(
+        lambda: view.scene.get_handle_by_name("/postop/suture/forces"), "the first force arrows"
+    )
+    arrows = np.asarray(forces.points, dtype=float)  # (P, 2, 3) mm: the arrows of one frame
+    targets = np.asarray(view.scene.get_handle_by_name("/postop/suture/targets").points, float)
+    resection = view.session.value("resection")
+    assert arrows.shape == (2 * len(resection.border), 2, 3)
+    assert targets.shape == (len(arrows), 3)
+    to_target = targets - arrows[:, 0]
+    vector = arrows[:, 1] - arrows[:, 0]
+    d = np.linalg.norm(to_target, axis=1)
+    length = np.linalg.norm(vector, axis=1)
+    far = d > 0.05  # mm: a direction is defined
+    cosine = np.sum(vector[far] * to_target[far], axis=1) / (length[far] * d[far])
+    np.testing.assert_allclose(cosine, 1.0, atol=1e-3)
+    assert length.max() <= FORCE_ARROW_MM * (1 + 1e-3)
+    decay_mm = 1.0  # the suture step's default decay length
+    law = -np.expm1(-d / decay_mm)
+    np.testing.assert_allclose(length[far] / law[far], (length / law)[far].mean(), rtol=1e-2)
+
+    wait_for(lambda: "suture" in view.drawn, "the sutured tongue")
+    idle(view)
+    assert view.scene.get_handle_by_name("/postop/suture") is None  # the stream is gone
+    sutured = view.scene.get_handle_by_name("/postop/sutured/tongue")
+    result = view.session.value("suture")
+    np.testing.assert_allclose(sutured.vertices, draw.to_mm(result.vertices), atol=1e-3)
+    frames = [e["frame"] for e in events if e["type"] == "frame"]
+    pulls = [f for f in frames if f["stage"] == "pull"]
+    for f in pulls:
+        n = len(f["force_points_mm"])
+        assert np.shape(f["forces_n"]) == np.shape(f["targets_mm"]) == (n, 3)
+    assert all(len(f["forces_n"]) == 0 and len(f["knots_mm"]) > 0 for f in frames[len(pulls) :])
+    assert not notes, notes
+
+
+def test_postop_model_with_grey_fibrosis_and_views(tab):
+    view, client, notes, _, _ = tab
+    p = view.panel
+    assert not p.fibrosis_extent_mm.disabled and not p.fibrosis_stiffness.disabled
+    client.set(p.fibrosis_extent_mm, 14.0)
+    client.set(p.fibrosis_stiffness, "24")
+    wait_for(lambda: p.fibrosis_stiffness.value == "24", "the stiffness on the server", 10)
+    client.click(p.build_postop)
+    wait_for(lambda: "postop" in view.drawn, "the post-op model")
+    idle(view)
+    inputs = view.session.state()["steps"][-1]["inputs"]
+    assert inputs["fibrosis_extent_mm"] == 14.0 and inputs["fibrosis_factor"] == 24.0
+    assert p.fibrosis_extent_mm.disabled and p.fibrosis_stiffness.disabled  # recorded
+
+    model = view.session.value("postop")
+    vm = model.voxel
+    tongue = view.scene.get_handle_by_name("/postop/model/tongue")
+    np.testing.assert_allclose(tongue.vertices, draw.to_mm(vm.surface_vertices), atol=1e-3)
+    np.testing.assert_array_equal(tongue.faces, vm.surface_faces)
+    grey = view.scene.get_handle_by_name("/postop/model/fibrosis")
+    flagged = np.asarray(model.fibrosis, dtype=bool)
+    assert 0 < flagged.sum() < vm.mesh.element_count
+    assert len(grey.batched_positions) == flagged.sum()
+    np.testing.assert_allclose(
+        grey.batched_positions, draw.to_mm(vm.mesh.centroids()[flagged]), atol=1e-3
+    )
+    colours = np.asarray(grey.batched_colors).reshape(-1, 3)
+    np.testing.assert_array_equal(colours, np.broadcast_to(draw.FIBROSIS, colours.shape))
+    cube = np.ptp(np.asarray(grey.vertices), axis=0)  # mm: one element's edge
+    np.testing.assert_allclose(cube, vm.spacing * 1e3, rtol=1e-6)
+    # the grey elements lie within the extent of the sutured wound
+    assert np.all(np.asarray(model.scar_distance)[flagged] <= 14e-3)
+    assert "fibrotic" in p.outcome_info.content
+
+    # the latest stage shows; pre-op and post-op side by side (set when the resection came)
+    visible = {
+        name: view.scene.get_handle_by_name(name).visible
+        for name in ("/postop/resected", "/postop/sutured", "/postop/model")
+    }
+    assert visible == {"/postop/resected": False, "/postop/sutured": False, "/postop/model": True}
+    pre, post = view.scene.get_handle_by_name("/preop"), view.scene.get_handle_by_name("/postop")
+    assert p.view_mode.value == "side by side"
+    assert pre.visible and post.visible
+    np.testing.assert_allclose(post.position, view.beside)
+    # the offset keeps the two tongues apart
+    bounds = draw.to_mm(vm.surface_vertices)
+    preop_bounds = draw.to_mm(view.session.value("preop").surface.vertices)
+    shifted = bounds + view.beside
+    right = view.beside / np.linalg.norm(view.beside)
+    assert (shifted @ right).min() > (preop_bounds @ right).max()
+    client.set(p.view_mode, "post-op")
+    wait_for(lambda: not pre.visible, "pre-op hidden", 10)
+    idle(view)
+    assert post.visible
+    np.testing.assert_allclose(post.position, 0.0)
+    client.set(p.view_mode, "pre-op")
+    wait_for(lambda: not post.visible, "post-op hidden", 10)
+    idle(view)
+    assert pre.visible
+    client.set(p.view_mode, "side by side")
+    wait_for(lambda: post.visible and pre.visible, "both shown", 10)
+    assert not notes, notes
+
+
+def test_maneuvers_progress_chart_and_table(tab):
+    view, client, notes, _, events = tab
+    p = view.panel
+    view.maneuver_inputs = MANEUVERS
+    n_events = len(events)
+    client.click(p.run_maneuvers)
+    wait_for(lambda: p.progress.visible, "the progress bar", 30)
+    wait_for(lambda: "maneuvers" in view.drawn, "the maneuvers' results")
+    idle(view)
+    assert not p.progress.visible
+    jobs = [
+        e["job"]
+        for e in events[n_events:]
+        if e["type"] == "job" and e["job"]["step"] == "maneuvers"
+    ]
+    running = [j["progress"] for j in jobs if j["status"] == "running"]
+    assert len(running) >= 3 and running == sorted(running)
+    assert jobs[-1]["status"] == "done"
+
+    distances = view.session.state()["steps"][-1]["summary"]["travelled_distance_mm"]
+    assert list(distances) == ["left"] and list(distances["left"]) == ["preop", "postop", "7mm_x6"]
+    assert p.chart.visible
+    image = np.asarray(p.chart.image)
+    assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
+    assert image.reshape(-1, 3).std(axis=0).min() > 10  # bars, not a blank image
+    rows = [r for r in p.table.content.splitlines() if r.startswith("| left")]
+    assert len(rows) == 1
+    shown = [float(c) for c in rows[0].strip("|").split("|")[1:]]
+    np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
+    assert p.run_maneuvers.disabled  # done: undo to run them again
+    assert not notes, notes
+
+
+def test_save_and_downloads(tab):
+    view, client, notes, files, _ = tab
+    p = view.panel
+    for button in (p.save_plan, p.download_meshes, p.download_report):
+        client.click(button)
+    wait_for(lambda: len(files) == 3, "three downloads", 60)
+    idle(view)
+    plan = json.loads(files["glossplan-plan.json"])
+    assert plan == json.loads(json.dumps(view.session.plan()))
+    assert [s["step"] for s in plan["steps"]][-3:] == ["suture", "postop", "maneuvers"]
+    meshes = zipfile.ZipFile(io.BytesIO(files["glossplan-meshes.zip"]))
+    names = set(meshes.namelist())
+    assert {"suture_surface_mm.stl", "postop_surface_mm.stl", "postop_fe_mesh_mm.vtu"} <= names
+    assert len(meshes.read("postop_fibrosis_mm.stl")) > 84  # the grey elements' surface
+    report = zipfile.ZipFile(io.BytesIO(files["glossplan-results.zip"]))
+    assert {"session.json", "session.csv", "results.json", "report.html"} <= set(report.namelist())
+    results = json.loads(report.read("results.json"))
+    summary = view.session.state()["steps"][-1]["summary"]
+    assert results["maneuvers"] == summary["travelled_distance_mm"]
+    assert not notes, notes
+
+
+def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
+    """A refused action names what to do; a failed post-op job says what failed, in words,
+    and leaves the plan and the scene as they were."""
+    view, client, notes, _, _ = tab
+    steps = [s["step"] for s in view.session.state()["steps"]]
+    # the callback of a disabled button still reaches the session: it refuses
+    view.act("run the maneuvers", lambda: view.session.run_step("maneuvers", MANEUVERS))
+    wait_for(lambda: notes, "the refusal", 30)
+    title, body = notes.pop()
+    assert title == "Cannot run the maneuvers" and body
+    assert "Traceback" not in body
+
+    # undo the maneuvers and the post-op model; a post-op build that fails unexpectedly
+    for _ in range(2):
+        client.click(view.panel.undo_step)
+        n = len(steps) - 1
+        wait_for(lambda n=n: len(view.session.state()["steps"]) == n, "the undo", 30)
+        steps = steps[:-1]
+    wait_for(lambda: "postop" not in view.drawn, "the post-op model taken back", 30)
+    idle(view)
+    assert view.scene.get_handle_by_name("/postop/model") is None
+    assert view.scene.get_handle_by_name("/postop/sutured").visible
+    assert view.panel.chart.visible is False and view.panel.table.content == ""
+
+    import sim.postop
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("the sutured surface could not be\nre-voxelised")
+
+    monkeypatch.setattr(sim.postop, "build_postop", fails)
+    client.click(view.panel.build_postop)
+    wait_for(lambda: notes, "the failure's notification", 60)
+    idle(view)
+    title, body = notes.pop()
+    assert title == "Post-operative model failed"
+    assert body.startswith("the sutured surface could not be re-voxelised")
+    assert "Traceback" not in body and "RuntimeError(" not in body
+    assert [s["step"] for s in view.session.state()["steps"]] == steps
+    assert "postop" not in view.drawn and not view.panel.progress.visible
+    assert not view.panel.build_postop.disabled  # it can be tried again
+
+
+def test_readable_error_of_worker_messages():
+    assert readable_error("fibrosis_factor: 0.5 is less than 1") == (
+        "fibrosis_factor: 0.5 is less than 1"
+    )
+    assert readable_error("internal error: StaticSolveError('no equilibrium:\\nit\\'s stuck')") == (
+        "no equilibrium: it's stuck (StaticSolveError; details in the server log)"
+    )
+    assert "server log" in readable_error(None)
