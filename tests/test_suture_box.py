@@ -113,3 +113,52 @@ def test_postop_fibrosis_grows_with_extent(sutured):
     assert len(m.tongue.fibres) > 0
     with pytest.raises(PostopError, match="factor"):
         build_postop(result, 39 * MM3, 7 * MM, 0.5, attachments=attachments, sigma_max=sigma)
+
+
+def test_frames_carry_the_point_forces_and_their_targets(sutured):
+    """Each pull frame carries where the point forces act, their vectors (N) and targets, one
+    per ring point; the forces follow the decaying law F (1 - exp(-d / l)) towards the
+    target, so they shrink as the points near their targets. Settle frames carry knots, no
+    forces. The session's frame events carry the same values in mm and N."""
+    from app.steps.suture import frame_event
+
+    _, wound, _, frames = sutured
+    params = SutureParams()
+    steps = frames[:-1]
+    pulls = [f for f in steps if f.stage == "pull"]
+    n = 2 * len(wound.border)
+    for f in pulls:
+        assert f.force_points.shape == f.force_vectors.shape == f.targets.shape == (n, 3)
+        assert f.knots.shape == (0, 2, 3)
+        r = f.targets - f.force_points
+        d = np.linalg.norm(r, axis=1)
+        magnitude = params.force_magnitude * -np.expm1(-d / params.decay_length)
+        np.testing.assert_allclose(np.linalg.norm(f.force_vectors, axis=1), magnitude, rtol=1e-9)
+        np.testing.assert_allclose(
+            f.force_vectors, magnitude[:, None] * r / d[:, None], rtol=1e-9, atol=1e-15
+        )
+        np.testing.assert_allclose(d.max(), f.max_target_distance, rtol=1e-12)
+    np.testing.assert_allclose(pulls[0].targets, pulls[-1].targets)  # the targets stay put
+    # nearer the target, smaller the force: for every point between the first and last pull
+    first, last = pulls[0], pulls[-1]
+    d0 = np.linalg.norm(first.targets - first.force_points, axis=1)
+    d1 = np.linalg.norm(last.targets - last.force_points, axis=1)
+    f0 = np.linalg.norm(first.force_vectors, axis=1)
+    f1 = np.linalg.norm(last.force_vectors, axis=1)
+    assert np.all((d1 < d0) == (f1 < f0))
+    assert f1.sum() < f0.sum()
+    for f in steps[len(pulls) :]:
+        assert f.stage == "settle"
+        assert f.force_points.shape == f.force_vectors.shape == f.targets.shape == (0, 3)
+        assert f.knots.ndim == 3 and f.knots.shape[1:] == (2, 3) and len(f.knots) > 0
+
+    event = frame_event(first, wound.voxel.surface_faces)
+    np.testing.assert_allclose(event["force_points_mm"], first.force_points / MM, atol=6e-4)
+    np.testing.assert_allclose(event["targets_mm"], first.targets / MM, atol=6e-4)
+    np.testing.assert_allclose(event["forces_n"], first.force_vectors, atol=6e-7)
+    assert np.shape(event["surface_vertices_mm"]) == first.surface_vertices.shape
+    assert np.shape(event["surface_faces"]) == np.shape(wound.voxel.surface_faces)
+    settle = frame_event(steps[-1], None)
+    assert "surface_faces" not in settle
+    assert settle["forces_n"] == settle["force_points_mm"] == settle["targets_mm"] == []
+    np.testing.assert_allclose(settle["knots_mm"], steps[-1].knots / MM, atol=6e-4)
