@@ -56,12 +56,12 @@ def trial_newton_options():
 def control_matrix(bundle_names: Sequence[str], controls: Sequence[str]) -> np.ndarray:
     """(B, m) 0/1: which bundles each control drives. Raises :class:`InverseError` for an
     unknown name, a repeated name, or two controls that share a bundle."""
-    from sim.muscles.model import _group
+    from sim.muscles.model import bundle_group
 
-    groups = {_group(b) for b in bundle_names}
+    groups = {bundle_group(b) for b in bundle_names}
     C = np.zeros((len(bundle_names), len(controls)))
     for j, name in enumerate(controls):
-        hit = [i for i, b in enumerate(bundle_names) if b == name or _group(b) == name]
+        hit = [i for i, b in enumerate(bundle_names) if b == name or bundle_group(b) == name]
         if not hit:
             raise InverseError(
                 f"unknown muscle {name!r}; use a group ({', '.join(sorted(groups))}) or a bundle "

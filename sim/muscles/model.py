@@ -106,11 +106,13 @@ class TongueModel:
 
 def muscle_names(bundle_names: tuple[str, ...]) -> tuple[str, ...]:
     """Every accepted excitation name: the groups, then the bundles."""
-    groups = tuple(g for g in GROUPS if any(_group(n) == g for n in bundle_names))
+    groups = tuple(g for g in GROUPS if any(bundle_group(n) == g for n in bundle_names))
     return groups + tuple(bundle_names)
 
 
-def _group(bundle: str) -> str:
+def bundle_group(bundle: str) -> str:
+    """The group of a bundle name: ``"GGP_L"`` -> ``"GGP"``; an unpaired bundle (``"SL"``) is
+    its own group."""
     return bundle[:-2] if bundle.endswith(("_L", "_R")) else bundle
 
 
@@ -129,7 +131,7 @@ def excitation_vector(
             ) from None
         if not np.isfinite(v) or v < 0.0 or v > 1.0:
             raise ExcitationError(f"excitation of {name!r} must lie in [0, 1], got {value!r}")
-        hit = [i for i, b in enumerate(bundle_names) if b == name or _group(b) == name]
+        hit = [i for i, b in enumerate(bundle_names) if b == name or bundle_group(b) == name]
         if not hit:
             groups = ", ".join(g for g in GROUPS if g in known)
             raise ExcitationError(
