@@ -6,9 +6,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from app.steps.spec import Artifact, StepSpec
-
-MM = 1e-3
+from app.steps.spec import MM, Artifact, module_step
 
 INPUT_SCHEMA = {
     "type": "object",
@@ -58,13 +56,10 @@ def selected_area(selection, surface: trimesh.Trimesh) -> trimesh.Trimesh:
     return surface.submesh([np.asarray(selection.faces)], append=True)
 
 
-STEP = StepSpec(
-    name="delineation",
-    title="Delineation",
+STEP = module_step(
+    __name__,
+    "Delineation",
     heavy=False,
-    input_schema=INPUT_SCHEMA,
-    compute=compute,
-    summarize=summarize,
     artifacts=(
         Artifact(
             "selected_area",

@@ -9,9 +9,9 @@ from pathlib import Path
 import meshio
 import numpy as np
 
+from app.steps.spec import MM
 from sim.voxel import VoxelMesh
 
-MM = 1e-3
 MEDIA_TYPES = {
     "stl": "model/stl",
     "ply": "application/ply",

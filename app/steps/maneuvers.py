@@ -7,9 +7,7 @@ model without fibrosis and the post-op model with each fibrosis variant
 
 from __future__ import annotations
 
-from app.steps.spec import StepSpec
-
-MM = 1e-3
+from app.steps.spec import MM, module_step
 
 PAPER_MANEUVERS = (
     {"name": "forward", "tip_displacement_mm": [-8.0, 0.0, 0.0]},
@@ -100,11 +98,4 @@ def summarize(result) -> dict:
     }
 
 
-STEP = StepSpec(
-    name="maneuvers",
-    title="Maneuvers",
-    heavy=True,
-    input_schema=INPUT_SCHEMA,
-    compute=compute,
-    summarize=summarize,
-)
+STEP = module_step(__name__, "Maneuvers", heavy=True)

@@ -10,21 +10,15 @@ import numpy as np
 import trimesh
 
 from app.steps.export_meshes import voxel_fe_mesh
-from app.steps.spec import Artifact, StepSpec
-
-MM = 1e-3
-MM3 = 1e-9
+from app.steps.fe_mesh import element_volume_input, element_volume_of, fe_mesh_summary
+from app.steps.spec import MM, MM3, Artifact, module_step
 
 INPUT_SCHEMA = {
     "type": "object",
     "properties": {
-        "element_volume_mm3": {
-            "type": "number",
-            "minimum": 1.0,
-            "maximum": 1000.0,
-            "description": "element volume of the post-op FE mesh, mm^3 (default: the pre-op "
-            "model's)",
-        },
+        "element_volume_mm3": element_volume_input(
+            "element volume of the post-op FE mesh, mm^3 (default: the pre-op model's)"
+        ),
         "fibrosis_extent_mm": {
             "type": "number",
             "minimum": 0.0,
@@ -49,11 +43,7 @@ INPUT_SCHEMA = {
 def compute(inputs: dict, previous: dict, progress):
     from sim.postop import build_postop
 
-    element_volume = inputs.get("element_volume_mm3")
-    if element_volume is None:
-        element_volume = previous["preop"].voxel.element_volume
-    else:
-        element_volume *= MM3
+    element_volume = element_volume_of(inputs, previous)
     progress(0.0, "new FE mesh, muscles and fibrosis")
     return build_postop(
         previous["suture"],
@@ -110,10 +100,7 @@ def summarize(postop) -> dict:
     vm = postop.voxel
     surface = postop_surface(postop)
     return {
-        "element_count": int(vm.mesh.element_count),
-        "node_count": int(vm.mesh.node_count),
-        "element_edge_mm": float(vm.spacing / MM),
-        "fe_volume_mm3": float(vm.volume / MM3),
+        **fe_mesh_summary(vm),
         "surface_volume_mm3": float(surface.volume / MM3),
         "watertight": bool(surface.is_watertight),
         "fibrosis_extent_mm": float(postop.fibrosis_extent / MM),
@@ -124,13 +111,10 @@ def summarize(postop) -> dict:
     }
 
 
-STEP = StepSpec(
-    name="postop",
-    title="Post-operative model",
+STEP = module_step(
+    __name__,
+    "Post-operative model",
     heavy=True,
-    input_schema=INPUT_SCHEMA,
-    compute=compute,
-    summarize=summarize,
     artifacts=(
         Artifact(
             "surface", "surface", "the post-op tongue surface", lambda v, p: postop_surface(v)

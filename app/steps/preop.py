@@ -7,12 +7,9 @@ from dataclasses import dataclass
 
 import trimesh
 
-from app.steps.export_meshes import voxel_fe_mesh
-from app.steps.spec import Artifact, StepSpec
+from app.steps.fe_mesh import element_volume_input, fe_mesh_artifact
+from app.steps.spec import MM, MM3, Artifact, module_step
 from sim.voxel import VoxelMesh
-
-MM = 1e-3
-MM3 = 1e-9
 
 
 @dataclass(frozen=True)
@@ -27,13 +24,9 @@ class PreopModel:
 INPUT_SCHEMA = {
     "type": "object",
     "properties": {
-        "element_volume_mm3": {
-            "type": "number",
-            "minimum": 1.0,
-            "maximum": 1000.0,
-            "default": 16.0,
-            "description": "volume of each cubic FE element, mm^3 (paper: 16, 39, 141)",
-        },
+        "element_volume_mm3": element_volume_input(
+            "volume of each cubic FE element, mm^3 (paper: 16, 39, 141)", default=16.0
+        ),
     },
     "additionalProperties": False,
 }
@@ -64,20 +57,12 @@ def summarize(value: PreopModel) -> dict:
     }
 
 
-STEP = StepSpec(
-    name="preop",
-    title="Pre-operative model",
+STEP = module_step(
+    __name__,
+    "Pre-operative model",
     heavy=False,
-    input_schema=INPUT_SCHEMA,
-    compute=compute,
-    summarize=summarize,
     artifacts=(
         Artifact("surface", "surface", "smooth tongue surface", lambda v, previous: v.surface),
-        Artifact(
-            "fe_mesh",
-            "volume",
-            "voxel hex FE mesh with attachment nodes",
-            lambda v, previous: voxel_fe_mesh(v.voxel),
-        ),
+        fe_mesh_artifact("voxel hex FE mesh with attachment nodes", lambda v: v.voxel),
     ),
 )

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.steps.spec import Artifact, StepSpec
+from app.steps.spec import MM, MM3, Artifact, module_step
 from sim.resection import PARAMETER_RANGES, ResectionParams
 
-MM = 1e-3
-MM3 = 1e-9
 _DEFAULTS = ResectionParams()
 
 
@@ -100,13 +98,10 @@ def summarize(volume) -> dict:
     }
 
 
-STEP = StepSpec(
-    name="resection_volume",
-    title="Resection volume",
+STEP = module_step(
+    __name__,
+    "Resection volume",
     heavy=False,
-    input_schema=INPUT_SCHEMA,
-    compute=compute,
-    summarize=summarize,
     artifacts=(
         Artifact("volume", "surface", "the closed resection volume", lambda v, p: v.mesh()),
     ),

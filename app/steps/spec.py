@@ -14,12 +14,17 @@ the step and reported in the state (millimetres, keys with unit suffixes).
 from __future__ import annotations
 
 import copy
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import jsonschema
 
+MM = 1e-3
+"""m per mm: step inputs and summaries are in millimetres, values in SI."""
+MM3 = 1e-9
+"""m^3 per mm^3."""
 SURFACE_FORMATS = ("stl", "ply", "obj")
 VOLUME_FORMATS = ("vtu",)
 
@@ -73,6 +78,25 @@ class StepSpec:
             if key not in out and "default" in prop:
                 out[key] = copy.deepcopy(prop["default"])
         return out
+
+
+def module_step(
+    module_name: str, title: str, *, heavy: bool, artifacts: tuple[Artifact, ...] = ()
+) -> StepSpec:
+    """The :class:`StepSpec` of a step module, built at its end as
+    ``STEP = module_step(__name__, title, heavy=...)``: the step is named after the module
+    (``app.steps.<name>``, as :func:`app.steps.registry` finds it) and takes the module's
+    ``INPUT_SCHEMA``, ``compute`` and ``summarize``."""
+    module = sys.modules[module_name]
+    return StepSpec(
+        name=module_name.rpartition(".")[2],
+        title=title,
+        heavy=heavy,
+        input_schema=module.INPUT_SCHEMA,
+        compute=module.compute,
+        summarize=module.summarize,
+        artifacts=artifacts,
+    )
 
 
 def _json_type(value: Any) -> str:
