@@ -10,8 +10,42 @@ import json
 from pathlib import Path
 
 
-def _add_element_size(p) -> None:
+def _add_out(p) -> None:
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+
+
+def _add_muscle_options(p) -> None:
+    """``--groups``, ``--no-gravity`` and ``--json``, shared by the studies."""
+    p.add_argument(
+        "--groups", metavar="NAMES", help="comma-separated muscle groups (default: all 11)"
+    )
+    p.add_argument("--no-gravity", action="store_true", help="switch gravity off")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _groups(arg: str | None) -> tuple[str, ...]:
+    """The muscle groups of ``--groups`` (all without it); ValueError naming unknown ones."""
+    from sim.reference import GROUPS
+
+    if arg is None:
+        return GROUPS
+    groups = tuple(s.strip() for s in arg.split(",") if s.strip())
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown or not groups:
+        raise ValueError(f"--groups: unknown group(s) {unknown or arg!r}; use {', '.join(GROUPS)}")
+    return groups
+
+
+def _out_dir(arg) -> Path:
+    """``--out`` as a path; ValueError if it exists and is not a folder."""
+    out = Path(arg)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    return out
+
+
+def _add_element_size(p) -> None:
+    _add_out(p)
     p.add_argument(
         "--element-volumes",
         type=float,
@@ -20,33 +54,17 @@ def _add_element_size(p) -> None:
         metavar="MM3",
         help="element volumes in mm^3 (default: 16 39 141)",
     )
-    p.add_argument(
-        "--groups",
-        metavar="NAMES",
-        help="comma-separated muscle groups (default: all 11)",
-    )
-    p.add_argument("--no-gravity", action="store_true", help="switch gravity off")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_muscle_options(p)
 
 
 def _run_element_size(args) -> int:
-    from sim.reference import GROUPS
     from sim.studies.element_size import element_size_study, write_csv, write_png
 
     volumes = [float(v) for v in args.element_volumes]
     if not volumes or any(not v > 0 for v in volumes):
         raise ValueError(f"--element-volumes must be positive, got {args.element_volumes}")
-    groups = GROUPS
-    if args.groups is not None:
-        groups = tuple(s.strip() for s in args.groups.split(",") if s.strip())
-        unknown = [g for g in groups if g not in GROUPS]
-        if unknown or not groups:
-            raise ValueError(
-                f"--groups: unknown group(s) {unknown or args.groups!r}; use {', '.join(GROUPS)}"
-            )
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+    groups = _groups(args.groups)
+    out = _out_dir(args.out)
     log = None if args.json else (lambda msg: print(f"  solving {msg}", flush=True))
     study = element_size_study(
         groups=groups, element_volumes_mm3=volumes, gravity=not args.no_gravity, progress=log
@@ -77,7 +95,7 @@ def _run_element_size(args) -> int:
 
 
 def _add_reference_comparison(p) -> None:
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    _add_out(p)
     p.add_argument(
         "--element-volume",
         type=float,
@@ -85,30 +103,16 @@ def _add_reference_comparison(p) -> None:
         metavar="MM3",
         help="element volume of the voxel model in mm^3 (default 16)",
     )
-    p.add_argument(
-        "--groups", metavar="NAMES", help="comma-separated muscle groups (default: all 11)"
-    )
-    p.add_argument("--no-gravity", action="store_true", help="switch gravity off")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_muscle_options(p)
 
 
 def _run_reference_comparison(args) -> int:
-    from sim.reference import GROUPS
     from sim.studies.reference_comparison import reference_comparison, write_outputs
 
     if not args.element_volume > 0:
         raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
-    groups = GROUPS
-    if args.groups is not None:
-        groups = tuple(s.strip() for s in args.groups.split(",") if s.strip())
-        unknown = [g for g in groups if g not in GROUPS]
-        if unknown or not groups:
-            raise ValueError(
-                f"--groups: unknown group(s) {unknown or args.groups!r}; use {', '.join(GROUPS)}"
-            )
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+    groups = _groups(args.groups)
+    out = _out_dir(args.out)
     log = None if args.json else (lambda g: print(f"  comparing {g}", flush=True))
     study = reference_comparison(
         groups, args.element_volume * 1e-9, gravity=not args.no_gravity, progress=log
@@ -130,6 +134,59 @@ def _run_reference_comparison(args) -> int:
     return 0
 
 
+def _add_calibrate_muscles(p) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--element-volume",
+        type=float,
+        default=16.0,
+        metavar="MM3",
+        help="element volume of the voxel model in mm^3 (default 16)",
+    )
+    p.add_argument("--sweeps", type=int, default=2, help="Gauss-Seidel sweeps (default 2)")
+    p.add_argument(
+        "--initial",
+        type=Path,
+        metavar="FILE",
+        help="a calibration file whose factors start the search (default: equal work)",
+    )
+    p.add_argument("--json", action="store_true", help="print the calibration as JSON")
+
+
+def _run_calibrate_muscles(args) -> int:
+    from sim.muscles.calibration import CALIBRATION_PATH, load_calibration, write_calibration
+    from sim.studies.reference_comparison import calibrate_muscles
+
+    if not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    if args.sweeps < 1:
+        raise ValueError(f"--sweeps must be at least 1, got {args.sweeps}")
+    initial = load_calibration(args.initial).factors if args.initial else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    log = None if args.json else (lambda msg: print(f"  {msg}", flush=True))
+    calibration, _ = calibrate_muscles(
+        args.element_volume * 1e-9, sweeps=args.sweeps, initial_factors=initial, progress=log
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    path = write_calibration(calibration, out / CALIBRATION_PATH.name)
+    if args.json:
+        print(json.dumps(calibration.to_json(), indent=2))
+        return 0
+    print(f"Muscle calibration ({args.element_volume:g} mm^3 voxel model) -> {path}")
+    for g, info in calibration.groups.items():
+        fit = ""
+        if info["along_ratio"] is not None:
+            fit = (
+                f"along-ratio {info['along_ratio']:6.3f}  "
+                f"mismatch {info['displacement_mismatch_mm']:6.2f} mm  "
+            )
+        print(f"  {g:6s} factor {info['factor']:7.3f}  {fit}({info['status']})")
+    print(f"  to use it: copy {path} to {CALIBRATION_PATH}")
+    return 0
+
+
 STUDIES = {
     "element-size": (
         "tip displacement of each muscle group at 16, 39 and 141 mm^3 (paper Figure 8)",
@@ -141,6 +198,11 @@ STUDIES = {
         "simulation (paper Figure 7)",
         _add_reference_comparison,
         _run_reference_comparison,
+    ),
+    "calibrate-muscles": (
+        "per-group element maximum stress matched to the reference model's response",
+        _add_calibrate_muscles,
+        _run_calibrate_muscles,
     ),
 }
 """name -> (help, add_arguments, run)."""
