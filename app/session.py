@@ -472,18 +472,12 @@ class Session:
 
             def commit() -> None:
                 self._store.commit_step(self.id, index, record, job.id, job.updated)
-                with self._lock:
-                    self._records.append(record)
-                    self._values = values + [value]
-                    self._revision += 1
+                self._adopt(done + [record], values + [value])
 
             job.finish_done(commit)
             self._evict()
 
-        self._submit(job, task)
-        if wait:
-            self._wait_or_raise(job)
-        return job
+        return self._run(job, task, wait)
 
     def undo(self) -> dict:
         """Remove the last step; returns the new state. :class:`Conflict`
@@ -537,18 +531,12 @@ class Session:
 
             def commit() -> None:
                 self._store.replace_plan(self.id, records, job.id, job.updated)
-                with self._lock:
-                    self._records = records
-                    self._values = values
-                    self._revision += 1
+                self._adopt(records, values)
 
             job.finish_done(commit)
             self._evict()
 
-        self._submit(job, task)
-        if wait:
-            self._wait_or_raise(job)
-        return job
+        return self._run(job, task, wait)
 
     def cancel(self, job_id: str) -> dict:
         """Ask a job to stop; returns its dict. :class:`Conflict` ``job_finished`` if it
@@ -589,8 +577,7 @@ class Session:
             values = self._ensure_values(n, revision, progress)
             job.finish_done(lambda: result.update(zip(names[:n], values, strict=True)))
 
-        self._submit(job, task)
-        self._wait_or_raise(job)
+        self._run(job, task, wait=True)
         return result
 
     def exports(self) -> list[dict]:
@@ -712,6 +699,22 @@ class Session:
         )
         self._jobs[job.id] = job
         self._active = job
+        return job
+
+    def _adopt(self, records: list[StepRecord], values: list[Any]) -> None:
+        """Make ``records`` (already saved) the plan, with their ``values``; called by a
+        plan-changing job's commit, while the plan is busy with that job."""
+        with self._lock:
+            self._records = records
+            self._values = values
+            self._revision += 1
+
+    def _run(self, job: Job, task, wait: bool) -> Job:
+        """Hand ``task`` to the worker as ``job``; with ``wait``, wait for it (raising its
+        failure)."""
+        self._submit(job, task)
+        if wait:
+            self._wait_or_raise(job)
         return job
 
     def _submit(self, job: Job, task) -> None:
