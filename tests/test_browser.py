@@ -174,6 +174,13 @@ def tongue_mask(rgb: np.ndarray) -> np.ndarray:
     return (r > 60) & (r - g > 35) & (r - b > 35)
 
 
+def grey_mask(rgb: np.ndarray) -> np.ndarray:
+    """Canvas pixels (left of the panel) in the fibrotic elements' shaded grey: neither the
+    white background, the beige palate nor the pink tongue."""
+    r, g, b = (rgb[:, : int(0.7 * WIDTH), k].astype(int) for k in range(3))
+    return (np.abs(r - g) < 14) & (np.abs(g - b) < 14) & (np.abs(r - b) < 14) & (r > 50) & (r < 200)
+
+
 @pytest.fixture(scope="module")
 def chromium() -> str:
     binary = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -297,6 +304,9 @@ def stream_two_frames(view) -> dict:
 
 
 def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
+    from PIL import Image
+
+    from app.evaluate import with_element_volume
     from sim.resection import lateral_border_chain
     from sim.tongue import preop_surface
 
@@ -416,6 +426,34 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
             view.session.state()["steps"][1]["inputs"]["points_mm"],
         )
         assert second.session_id != view.session_id
+
+        # on to the post-op model: the same plan at 141 mm^3 with a short suture and the
+        # post-op model (7 mm of fibrosis, x 6) loaded; its fibrotic elements show grey
+        close_notifications(other)
+        loaded = other.screenshot()[0]
+        case = with_element_volume(view.session.plan(), 141.0)
+        case["steps"] += [
+            {"step": "suture", "inputs": {"pull_steps": 3, "settle_seconds": 0.3}},
+            {"step": "postop", "inputs": {"fibrosis_extent_mm": 7.0, "fibrosis_factor": 6.0}},
+        ]
+        postop = tmp_path / "postop.json"
+        postop.write_text(json.dumps(case))
+        other.upload(str(postop))
+        wait_for(lambda: "postop" in second.drawn or None, "the post-op model", timeout=180.0)
+        assert second.painter.idle(TIMEOUT)
+        model = second.session.value("postop")
+        grey = second.scene.get_handle_by_name("/postop/model/fibrosis")
+        assert len(grey.batched_positions) == model.fibrosis_count > 0
+        assert second.scene.get_handle_by_name("/postop/model/tongue").visible
+        assert second.panel.element_volume.value == "141"
+        close_notifications(other)
+        shown = screenshot_when(
+            other,
+            lambda s: grey_mask(s).mean() > grey_mask(loaded).mean() + 0.0005,
+            "the grey fibrotic elements on screen",
+        )
+        if path := os.environ.get("GLOSSPLAN_POSTOP_SCREENSHOT"):
+            Image.fromarray(shown).save(path)
     finally:
         other.close()
 
@@ -432,6 +470,7 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
     page.click(*wait_for(lambda: page.centre_of("Undo last step", "button"), "the Undo button"))
     wait_for(lambda: "resection_volume" not in view.drawn or None, "the second undo")
     wait_for(lambda: view.volume is not None or None, "the volume draft")
+    assert view.painter.idle(TIMEOUT)  # the handles are placed after the volume is computed
     assert not view.panel.apex_depth_mm.disabled
     np.testing.assert_allclose(view.panel.apex_depth_mm.value, vol.params.apex_depth / 1e-3 + 3)
     assert view.scene.get_handle_by_name("/plan/handles/apex") is not None
