@@ -12,6 +12,8 @@ Python API (all methods are thread-safe)::
     manager = SessionManager(store)
     session_id, token = manager.create()
     session = manager.get(session_id, token)      # NotFound for an unknown id or wrong token
+    manager.evict_idle()     # idle sessions leave memory (also done by a background thread);
+                             # get() loads one again from the store (see SessionManager)
 
     job = session.run_step("preop", {"element_volume_mm3": 141})
     # light steps (StepSpec.heavy False) wait for the result; heavy ones return at once with a
