@@ -7,8 +7,9 @@ node of the given hierarchical name. Names used by the planner::
     /preop/tongue  /preop/fe_mesh  /preop/attachments/{jaw,hyoid}  /preop/muscles/<bundle>
     /palate
     /plan/delineation/{points,chain}  /plan/selection  /plan/volume  /plan/closure_line
-    /suture/tongue  /suture/forces  /suture/targets
-    /postop/tongue  /postop/fibrosis
+    /postop/resected/{tongue,wound,fe_mesh}  /postop/sutured/tongue
+    /postop/suture/{tongue,forces,targets,knots}   (the streamed suture)
+    /postop/model/{tongue,fibrosis,fe_mesh}        (fibrosis: one grey cube per element)
 
 Nothing here holds state; the session wiring in :mod:`app.ui.app` keeps the handles.
 """
