@@ -134,6 +134,59 @@ def _run_reference_comparison(args) -> int:
     return 0
 
 
+def _add_calibrate_muscles(p) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--element-volume",
+        type=float,
+        default=16.0,
+        metavar="MM3",
+        help="element volume of the voxel model in mm^3 (default 16)",
+    )
+    p.add_argument("--sweeps", type=int, default=2, help="Gauss-Seidel sweeps (default 2)")
+    p.add_argument(
+        "--initial",
+        type=Path,
+        metavar="FILE",
+        help="a calibration file whose factors start the search (default: equal work)",
+    )
+    p.add_argument("--json", action="store_true", help="print the calibration as JSON")
+
+
+def _run_calibrate_muscles(args) -> int:
+    from sim.muscles.calibration import CALIBRATION_PATH, load_calibration, write_calibration
+    from sim.studies.reference_comparison import calibrate_muscles
+
+    if not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    if args.sweeps < 1:
+        raise ValueError(f"--sweeps must be at least 1, got {args.sweeps}")
+    initial = load_calibration(args.initial).factors if args.initial else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    log = None if args.json else (lambda msg: print(f"  {msg}", flush=True))
+    calibration, _ = calibrate_muscles(
+        args.element_volume * 1e-9, sweeps=args.sweeps, initial_factors=initial, progress=log
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    path = write_calibration(calibration, out / CALIBRATION_PATH.name)
+    if args.json:
+        print(json.dumps(calibration.to_json(), indent=2))
+        return 0
+    print(f"Muscle calibration ({args.element_volume:g} mm^3 voxel model) -> {path}")
+    for g, info in calibration.groups.items():
+        fit = ""
+        if info["along_ratio"] is not None:
+            fit = (
+                f"along-ratio {info['along_ratio']:6.3f}  "
+                f"mismatch {info['displacement_mismatch_mm']:6.2f} mm  "
+            )
+        print(f"  {g:6s} factor {info['factor']:7.3f}  {fit}({info['status']})")
+    print(f"  to use it: copy {path} to {CALIBRATION_PATH}")
+    return 0
+
+
 STUDIES = {
     "element-size": (
         "tip displacement of each muscle group at 16, 39 and 141 mm^3 (paper Figure 8)",
@@ -145,6 +198,11 @@ STUDIES = {
         "simulation (paper Figure 7)",
         _add_reference_comparison,
         _run_reference_comparison,
+    ),
+    "calibrate-muscles": (
+        "per-group element maximum stress matched to the reference model's response",
+        _add_calibrate_muscles,
+        _run_calibrate_muscles,
     ),
 }
 """name -> (help, add_arguments, run)."""

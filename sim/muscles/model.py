@@ -3,7 +3,8 @@
 - ``reference``: the Buchaillard hex mesh (740 elements) with every bundle as string muscles,
   ArtiSynth's force distribution, and activation stiffening.
 - ``voxel``: a voxel hex mesh with Blemker element muscles resampled from the muscle field
-  (maximum stress per bundle calibrated by equal work, :mod:`sim.muscles.calibration`); the
+  (maximum stress per bundle calibrated on the reference model's response, starting from
+  equal work, :mod:`sim.muscles.calibration`); the
   styloglossus is a string muscle between points embedded in the voxel mesh and the fixed
   styloid points.
 
@@ -24,7 +25,12 @@ import numpy as np
 
 from sim.hexmesh import EmbeddedPoints, HexMesh
 from sim.muscle_field import MuscleField
-from sim.muscles.calibration import calibrated_sigma_max, field_bundle_volumes
+from sim.muscles.calibration import (
+    CALIBRATION_PATH,
+    calibrated_sigma_max,
+    field_bundle_volumes,
+    load_calibration,
+)
 from sim.muscles.elements import ElementMuscles, element_muscles
 from sim.muscles.field import DEFAULT_SPACING, reference_muscle_field
 from sim.muscles.strings import BoundStrings, bind_strings, reference_string_muscles
@@ -97,6 +103,19 @@ class TongueModel:
         a = np.clip(self.members.astype(float) @ np.asarray(excitation, float), 0.0, 1.0)
         return 1.0 + STIFFENING_FACTOR * a
 
+    def with_sigma_max(self, sigma_max: np.ndarray) -> TongueModel:
+        """The same model with element maximum stress ``sigma_max`` (B,) Pa per bundle (the
+        FE data is shared)."""
+        sig = np.asarray(sigma_max, dtype=float)
+        if sig.shape != (len(self.bundle_names),) or not np.all(np.isfinite(sig) & (sig >= 0)):
+            raise ValueError(
+                f"sigma_max must be {len(self.bundle_names)} finite values >= 0 Pa, got {sig}"
+            )
+        out = replace(self, sigma_max=sig)
+        if "_discretization" in self.__dict__:
+            object.__setattr__(out, "_discretization", self.__dict__["_discretization"])
+        return out
+
     def with_stiffening(self, on: bool) -> TongueModel:
         out = replace(self, activation_stiffening=bool(on))
         if "_discretization" in self.__dict__:
@@ -150,11 +169,25 @@ def builtin_field(spacing: float = DEFAULT_SPACING) -> MuscleField:
 
 
 @lru_cache(maxsize=1)
-def builtin_sigma_max() -> np.ndarray:
-    """(B,) Pa: calibrated element maximum stress of each bundle of the built-in tongue."""
+def equal_work_sigma_max() -> np.ndarray:
+    """(B,) Pa: the equal-work element maximum stress of each bundle of the built-in tongue
+    (:mod:`sim.muscles.calibration`, step 1: the starting point of the response calibration)."""
     field = builtin_field()
     vol = field_bundle_volumes(field, DEFAULT_SPACING)
     sig = calibrated_sigma_max(reference_string_muscles(load_reference()), vol)
+    sig.setflags(write=False)
+    return sig
+
+
+@lru_cache(maxsize=1)
+def builtin_sigma_max() -> np.ndarray:
+    """(B,) Pa: calibrated element maximum stress of each bundle of the built-in tongue: the
+    stored response calibration (:data:`sim.muscles.calibration.CALIBRATION_PATH`), or the
+    equal-work stress when no calibration is stored. A stored file that is malformed or does
+    not fit the bundles raises :class:`sim.muscles.calibration.CalibrationError`."""
+    if not CALIBRATION_PATH.exists():
+        return equal_work_sigma_max()
+    sig = load_calibration(CALIBRATION_PATH).for_bundles(builtin_field().bundle_names).copy()
     sig.setflags(write=False)
     return sig
 

@@ -163,22 +163,38 @@ class ReferenceComparison:
         }
 
 
-def compare_group(
+@dataclass(frozen=True)
+class ReferenceResponse:
+    """The reference model's response to one group (m): ``excitation`` the level used,
+    ``nodes`` (P,) the tracked reference nodes, ``rest``/``passive``/``reached`` (P, 3) their
+    rest positions, passive equilibrium and equilibrium with the group excited, ``x`` (N, 3)
+    that equilibrium."""
+
+    group: str
+    excitation: float
+    nodes: np.ndarray
+    rest: np.ndarray
+    passive: np.ndarray
+    reached: np.ndarray
+    x: np.ndarray
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """(P, 3) m: what the muscle moves the tracked points from the passive equilibrium."""
+        return self.reached - self.passive
+
+
+def reference_response(
     group: str,
     reference,
-    voxel,
     *,
     reference_start: np.ndarray,
-    voxel_start: np.ndarray,
     gravity: bool = True,
     ladder: Sequence[float] = ACTIVATION_LADDER,
-    options: InverseOptions | None = None,
-) -> GroupComparison:
-    """Compare one group (module docstring). ``reference``/``voxel``: the two
-    :class:`~sim.muscles.model.TongueModel` values; ``*_start``: their passive equilibria.
-    Raises :class:`ForwardSolveError` if the reference model has no equilibrium at any level
-    of ``ladder``."""
-    from sim.inverse.tongue import tongue_inverse
+) -> ReferenceResponse:
+    """The group at 50 % (or the highest level of ``ladder`` with an equilibrium) in the
+    reference model, started from its passive equilibrium ``reference_start``. Raises
+    :class:`ForwardSolveError` if there is none at any level."""
     from sim.muscles.model import MuscleSolveError, simulate_static
 
     solved = None
@@ -197,18 +213,58 @@ def compare_group(
         )
     level, ref_result = solved
     nodes = tracked_nodes(load_reference(), group, ref_result.x)
-    rest = reference.mesh.nodes[nodes]
-    ref_points = node_points(reference.mesh.hexes, nodes)
-    target = ref_points.positions(reference.mesh.hexes, ref_result.x)
-    inverse = tongue_inverse(
-        voxel,
-        target,
-        points=voxel.voxel.embed(rest),
-        muscles=(group,),
-        gravity=gravity,
-        start=voxel_start,
-        options=options,
+    points = node_points(reference.mesh.hexes, nodes)
+    return ReferenceResponse(
+        group=group,
+        excitation=float(level),
+        nodes=nodes,
+        rest=reference.mesh.nodes[nodes],
+        passive=points.positions(reference.mesh.hexes, reference_start),
+        reached=points.positions(reference.mesh.hexes, ref_result.x),
+        x=ref_result.x,
     )
+
+
+def compare_group(
+    group: str,
+    reference,
+    voxel,
+    *,
+    reference_start: np.ndarray,
+    voxel_start: np.ndarray,
+    gravity: bool = True,
+    ladder: Sequence[float] = ACTIVATION_LADDER,
+    options: InverseOptions | None = None,
+) -> GroupComparison:
+    """Compare one group (module docstring). ``reference``/``voxel``: the two
+    :class:`~sim.muscles.model.TongueModel` values; ``*_start``: their passive equilibria.
+    The inverse simulation starts at the reference excitation (a start near the answer when
+    the element stress is calibrated; the bounded least squares moves it as far as needed).
+    Raises :class:`ForwardSolveError` if the reference model has no equilibrium at any level
+    of ``ladder``."""
+    from sim.inverse.tongue import tongue_inverse
+
+    resp = reference_response(
+        group, reference, reference_start=reference_start, gravity=gravity, ladder=ladder
+    )
+    level, rest, target = resp.excitation, resp.rest, resp.reached
+
+    def inverse_from(initial):
+        return tongue_inverse(
+            voxel,
+            target,
+            points=voxel.voxel.embed(rest),
+            muscles=(group,),
+            gravity=gravity,
+            start=voxel_start,
+            initial=initial,
+            options=options,
+        )
+
+    try:
+        inverse = inverse_from({group: level})
+    except ForwardSolveError:  # no equilibrium reached in one go from the passive state
+        inverse = inverse_from(None)
     if group in LATERAL_GROUPS:
         plane, origin, normal = (
             "coronal",
@@ -223,13 +279,13 @@ def compare_group(
         group=group,
         reference_excitation=float(level),
         rest_points=rest,
-        passive_points=ref_points.positions(reference.mesh.hexes, reference_start),
+        passive_points=resp.passive,
         reference_points=target,
         inverse=inverse,
         plane=plane,
         plane_origin=origin,
         reference_contour=section_segments(
-            *reference_surface(ref_result.x, reference.mesh.hexes), origin, normal
+            *reference_surface(resp.x, reference.mesh.hexes), origin, normal
         ),
         voxel_contour=section_segments(voxel_surface, vm.surface_faces, origin, normal),
         rest_contour=section_segments(
@@ -277,6 +333,233 @@ def reference_comparison(
         except ForwardSolveError as exc:
             failed[g] = str(exc)
     return ReferenceComparison(tuple(results), failed, element_volume, gravity, options.tolerance)
+
+
+CALIBRATION_FACTOR_BOUNDS = (0.05, 50.0)
+"""Smallest and largest factor on a group's equal-work stress."""
+
+CALIBRATION_TOLERANCE = 0.03
+"""Relative error of the along-reference displacement component at which a group is matched."""
+
+CALIBRATION_MAX_SOLVES = 6
+"""Forward solves per group and sweep."""
+
+MAX_LOG_STEP = np.log(8.0)
+"""Largest change of log(factor) in one secant step."""
+
+
+@dataclass(frozen=True)
+class GroupCalibration:
+    """One group's response calibration (m, SI; :mod:`sim.muscles.calibration`, step 2).
+
+    ``factor``: k_g on the equal-work stress. ``excitation``: the reference level both models
+    were excited at. ``reference_displacement``/``voxel_displacement`` (P, 3): the tracked
+    points' displacements from each model's passive equilibrium at that level (the voxel one
+    with ``factor``). ``status``: ``"matched"``, ``"saturated"`` (more stress moves the points
+    no further along the reference displacement: the closest found), ``"unstable above"`` (no
+    equilibrium with more stress), ``"opposite direction"`` (the voxel muscle has no component
+    along the reference displacement; equal-work factor kept), ``"solve limit"`` or
+    ``"string muscle"`` (not an element muscle in the voxel model). ``solves``: forward solves.
+    """
+
+    group: str
+    factor: float
+    excitation: float
+    reference_displacement: np.ndarray
+    voxel_displacement: np.ndarray
+    status: str
+    solves: int
+
+    @property
+    def ratio(self) -> float:
+        """Voxel displacement component along the reference displacement, over its length."""
+        return _along_ratio(self.voxel_displacement, self.reference_displacement)
+
+    @property
+    def mismatch(self) -> float:
+        """Largest distance between the two models' displacements of a tracked point, m."""
+        d = self.voxel_displacement - self.reference_displacement
+        return float(np.max(np.linalg.norm(d, axis=1)))
+
+    def to_json(self) -> dict:
+        """Millimetres at the edge; the voxel values are null for a string muscle."""
+        solved = bool(np.all(np.isfinite(self.voxel_displacement)))
+        return {
+            "factor": self.factor,
+            "status": self.status,
+            "reference_excitation": self.excitation,
+            "tracked": "lateral points" if self.group in LATERAL_GROUPS else "tip",
+            "reference_displacement_mm": (self.reference_displacement * 1e3).round(3).tolist(),
+            "voxel_displacement_mm": (self.voxel_displacement * 1e3).round(3).tolist()
+            if solved
+            else None,
+            "along_ratio": round(self.ratio, 4) if solved else None,
+            "displacement_mismatch_mm": round(self.mismatch * 1e3, 3) if solved else None,
+            "solves": self.solves,
+        }
+
+
+def _along_ratio(d: np.ndarray, d_ref: np.ndarray) -> float:
+    r = np.ravel(d_ref)
+    return float(np.ravel(d) @ r) / max(float(r @ r), 1e-300)
+
+
+def calibrate_group(
+    response: ReferenceResponse,
+    voxel,
+    equal_work: np.ndarray,
+    factors: dict[str, float],
+    *,
+    voxel_passive: np.ndarray,
+    gravity: bool = True,
+    tolerance: float = CALIBRATION_TOLERANCE,
+    max_solves: int = CALIBRATION_MAX_SOLVES,
+) -> GroupCalibration:
+    """The factor of ``response.group`` that makes the voxel model's displacement at the
+    reference excitation have the reference's component along the reference displacement
+    (relative error ``tolerance``), the other groups keeping ``factors``. Secant steps on
+    log(factor) from ``factors[group]`` (default 1), the first one assuming displacement
+    proportional to stress; ``voxel_passive``: the voxel model's passive equilibrium, the start
+    of every solve and the origin of its displacements."""
+    from sim.muscles.calibration import scaled_sigma_max
+    from sim.muscles.model import (
+        STRING_BUNDLES_VOXEL,
+        MuscleSolveError,
+        bundle_group,
+        simulate_static,
+    )
+
+    g, level = response.group, response.excitation
+    d_ref = response.displacement
+    bundles = [b for b in voxel.bundle_names if bundle_group(b) == g]
+    hexes = voxel.mesh.hexes
+    points = voxel.voxel.embed(response.rest)
+    y0 = points.positions(hexes, voxel_passive)
+    k0 = float(factors.get(g, 1.0))
+    lo, hi = np.log(CALIBRATION_FACTOR_BOUNDS[0]), np.log(CALIBRATION_FACTOR_BOUNDS[1])
+    solves = 0
+
+    def evaluate(s: float):
+        nonlocal solves
+        solves += 1
+        sig = scaled_sigma_max(equal_work, voxel.bundle_names, {**factors, g: float(np.exp(s))})
+        model = voxel.with_sigma_max(sig)
+        try:
+            x = simulate_static(model, {g: level}, gravity=gravity, start=voxel_passive).x
+        except MuscleSolveError:
+            return None
+        return points.positions(hexes, x) - y0
+
+    def result(s, d, status):
+        return GroupCalibration(g, float(np.exp(s)), level, d_ref, d, status, solves)
+
+    s0 = float(np.log(k0))
+    if all(b in STRING_BUNDLES_VOXEL for b in bundles):  # no element stress to calibrate
+        return result(s0, np.full_like(d_ref, np.nan), "string muscle")
+    d0 = evaluate(s0)
+    if d0 is None:
+        raise ForwardSolveError(f"voxel model: no equilibrium for {g} at {level} (factor {k0})")
+    r0 = _along_ratio(d0, d_ref)
+    if r0 <= 0:
+        return result(s0, d0, "opposite direction")
+    best = (abs(np.log(r0)), s0, d0)
+    good = (s0, np.log(r0))
+    s1 = float(np.clip(s0 - np.clip(np.log(r0), -MAX_LOG_STEP, MAX_LOG_STEP), lo, hi))
+    status = "solve limit"
+    while abs(good[1]) > np.log1p(tolerance):
+        if solves >= max_solves or s1 == good[0]:
+            status = "saturated" if s1 == good[0] else status
+            break
+        d1 = evaluate(s1)
+        if d1 is None:  # no equilibrium this strong: halve the step back towards the last good
+            s1 = 0.5 * (s1 + good[0])
+            status = "unstable above"
+            continue
+        r1 = _along_ratio(d1, d_ref)
+        if r1 <= 0:
+            s1 = 0.5 * (s1 + good[0])
+            continue
+        g1 = float(np.log(r1))
+        if abs(g1) < best[0]:
+            best = (abs(g1), s1, d1)
+        slope = (g1 - good[1]) / (s1 - good[0])
+        if slope < 0.05:  # more stress hardly moves the points further along the reference
+            status = "saturated"
+            break
+        step = float(np.clip(-g1 / slope, -MAX_LOG_STEP, MAX_LOG_STEP))
+        good = (s1, g1)
+        s1 = float(np.clip(s1 + step, lo, hi))
+    else:
+        status = "matched"
+    return result(best[1], best[2], status)
+
+
+def calibrate_muscles(
+    element_volume: float = 16e-9,
+    groups: Sequence[str] = GROUPS,
+    *,
+    sweeps: int = 2,
+    initial_factors: dict[str, float] | None = None,
+    gravity: bool = True,
+    progress=None,
+):
+    """The response calibration (:mod:`sim.muscles.calibration`, step 2) on the built-in
+    voxel model of ``element_volume`` m^3: ``sweeps`` Gauss-Seidel sweeps of
+    :func:`calibrate_group` over ``groups``, from ``initial_factors`` (default 1: equal work).
+    Returns the :class:`~sim.muscles.calibration.MuscleCalibration` and the last
+    :class:`GroupCalibration` of each group. ``progress(message)`` before each group."""
+    from sim.muscles.calibration import MuscleCalibration, scaled_sigma_max
+    from sim.muscles.model import (
+        equal_work_sigma_max,
+        reference_model,
+        simulate_static,
+        voxel_model,
+    )
+
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"unknown muscle group(s) {unknown}; use {', '.join(GROUPS)}")
+    if sweeps < 1:
+        raise ValueError(f"sweeps must be at least 1, got {sweeps}")
+    reference = reference_model()
+    reference_start = simulate_static(reference, {}, gravity=gravity).x
+    responses = {
+        g: reference_response(g, reference, reference_start=reference_start, gravity=gravity)
+        for g in groups
+    }
+    equal_work = equal_work_sigma_max()
+    base = voxel_model(element_volume)
+    names = base.bundle_names
+    factors = {g: float(k) for g, k in (initial_factors or {}).items() if g in GROUPS}
+    results: dict[str, GroupCalibration] = {}
+    passive = None
+    for sweep in range(sweeps):
+        model = base.with_sigma_max(scaled_sigma_max(equal_work, names, factors))
+        passive = simulate_static(model, {}, gravity=gravity, start=passive).x
+        for g in groups:
+            if progress:
+                progress(f"sweep {sweep + 1}/{sweeps}: {g}")
+            results[g] = calibrate_group(
+                responses[g], model, equal_work, factors, voxel_passive=passive, gravity=gravity
+            )
+            factors[g] = results[g].factor
+            model = base.with_sigma_max(scaled_sigma_max(equal_work, names, factors))
+    method = (
+        f"equal work x one factor per group, matched to the reference model's response at "
+        f"the reference excitation ({sweeps} Gauss-Seidel sweep(s) of secant steps on "
+        f"log(factor), relative tolerance {CALIBRATION_TOLERANCE:g}, gravity "
+        f"{'on' if gravity else 'off'}): sim.studies.reference_comparison.calibrate_muscles"
+    )
+    calibration = MuscleCalibration(
+        bundle_names=names,
+        sigma_max=scaled_sigma_max(equal_work, names, factors),
+        equal_work=equal_work,
+        factors=dict(factors),
+        element_volume=float(element_volume),
+        method=method,
+        groups={g: r.to_json() for g, r in results.items()},
+    )
+    return calibration, results
 
 
 def write_outputs(study: ReferenceComparison, out: Path) -> list[Path]:
