@@ -172,7 +172,17 @@ ROUTES: tuple[Route, ...] = (
 
 _JOB = {
     "type": "object",
-    "required": ["job_id", "kind", "step", "status", "progress", "message", "error"],
+    "required": [
+        "job_id",
+        "kind",
+        "step",
+        "status",
+        "progress",
+        "message",
+        "error",
+        "error_code",
+        "error_type",
+    ],
     "properties": {
         "job_id": {"type": "string"},
         "kind": {"enum": ["step", "replay", "restore"]},
@@ -180,7 +190,21 @@ _JOB = {
         "status": {"enum": ["queued", "running", "done", "failed", "cancelled", "interrupted"]},
         "progress": {"type": "number", "minimum": 0, "maximum": 1},
         "message": {"type": "string"},
-        "error": {"type": ["string", "null"]},
+        "error": {
+            "type": ["string", "null"],
+            "description": "why a failed job failed, in words (null unless failed)",
+        },
+        "error_code": {
+            "type": ["string", "null"],
+            "description": "stable code of the failure (null unless failed): the domain "
+            "error's own (e.g. too_few_points, surface_split), invalid_input for other inputs "
+            "the computation found bad, internal_error for a bug (see the server log); "
+            "jobs stored by an older version read null",
+        },
+        "error_type": {
+            "type": ["string", "null"],
+            "description": "exception class name of an internal_error (null otherwise)",
+        },
         "created": {"type": "number", "description": "Unix time, s"},
         "updated": {"type": "number", "description": "Unix time, s"},
     },

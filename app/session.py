@@ -81,7 +81,7 @@ from app.steps import registry
 from app.steps.export_meshes import MEDIA_TYPES, mesh_file
 from app.steps.spec import StepSpec
 from app.store import JobRecord, StepRecord, Store
-from app.worker import Job, Progress, SessionWorker
+from app.worker import INTERNAL_ERROR, Job, Progress, SessionWorker
 
 log = logging.getLogger(__name__)
 
@@ -741,9 +741,9 @@ class Session:
         job.wait()
         if job.status == "failed":
             error = job.error or "failed"
-            if job.error_code == "invalid_input":
+            if job.error_code != INTERNAL_ERROR:
                 raise InvalidInput(error)
-            raise JobFailed(error)
+            raise JobFailed(f"internal error ({job.error_type}): {error}")
 
     def _ensure_values(self, n: int, revision: int, progress) -> list[Any]:
         """Values of the first ``n`` steps, computing the uncached ones (worker thread
@@ -797,7 +797,9 @@ class Session:
 
     def _persist_job(self, job: Job) -> None:
         if job.kind != "restore":
-            self._store.update_job(job.id, job.status, job.message, job.error)
+            self._store.update_job(
+                job.id, job.status, job.message, job.error, job.error_code, job.error_type
+            )
 
     def _job_finished(self, job: Job) -> None:
         with self._lock:
@@ -820,6 +822,8 @@ def _job_record_dict(rec: JobRecord) -> dict:
         "progress": 1.0 if rec.status == "done" else 0.0,
         "message": rec.message,
         "error": rec.error,
+        "error_code": rec.error_code,
+        "error_type": rec.error_type,
         "created": rec.created,
         "updated": rec.updated,
     }

@@ -14,7 +14,10 @@ Tables:
 - ``sessions(id, token_sha256, created)``: the token itself is never stored, only its SHA-256.
 - ``steps(session_id, idx, name, inputs, summary, job_id, created)``: the plan, one row per
   completed step; ``inputs`` and ``summary`` are JSON (millimetres, as in case files).
-- ``jobs(id, session_id, kind, step, inputs, status, message, error, created, updated)``.
+- ``jobs(id, session_id, kind, step, inputs, status, message, error, created, updated,
+  error_code, error_type)``: ``error_code`` and ``error_type`` of a failed job as
+  :mod:`app.worker` sets them (added to a database of an older version when it opens; its
+  older failed jobs read ``None`` there).
 
 Durability: a step row is inserted in the same transaction that marks its job ``done``, with
 ``synchronous=FULL``, so a step is either saved and done or absent. Opening a store marks every
@@ -71,6 +74,8 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_by_session ON jobs(session_id, created);
 """
+_JOB_COLUMNS_ADDED = {"error_code": "TEXT", "error_type": "TEXT"}
+"""Columns of ``jobs`` added after its first version (``ALTER TABLE ... ADD COLUMN`` on open)."""
 
 
 class StoreError(RuntimeError):
@@ -104,6 +109,8 @@ class JobRecord:
     error: str | None
     created: float
     updated: float
+    error_code: str | None = None
+    error_type: str | None = None
 
 
 class Store:
@@ -150,6 +157,7 @@ class Store:
         self._conn.execute("PRAGMA synchronous=FULL")
         self._conn.execute("PRAGMA foreign_keys=ON")
         self._conn.executescript(_SCHEMA)
+        self._add_job_columns()
         self.recovered_jobs = self._recover()
 
     @property
@@ -164,6 +172,13 @@ class Store:
 
     def _transaction(self):
         return _Transaction(self._conn)
+
+    def _add_job_columns(self) -> None:
+        with self._lock, self._transaction() as c:
+            have = {row[1] for row in c.execute("PRAGMA table_info(jobs)")}
+            for name, kind in _JOB_COLUMNS_ADDED.items():
+                if name not in have:
+                    c.execute(f"ALTER TABLE jobs ADD COLUMN {name} {kind}")
 
     def _recover(self) -> int:
         with self._lock, self._transaction() as c:
@@ -264,7 +279,8 @@ class Store:
         with self._lock, self._transaction() as c:
             c.execute(
                 "INSERT INTO jobs(id, session_id, kind, step, inputs, status, message, error, "
-                "created, updated) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "created, updated, error_code, error_type) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job.id,
                     job.session_id,
@@ -276,14 +292,25 @@ class Store:
                     job.error,
                     job.created,
                     job.updated,
+                    job.error_code,
+                    job.error_type,
                 ),
             )
 
-    def update_job(self, job_id: str, status: str, message: str, error: str | None) -> None:
+    def update_job(
+        self,
+        job_id: str,
+        status: str,
+        message: str,
+        error: str | None,
+        error_code: str | None = None,
+        error_type: str | None = None,
+    ) -> None:
         with self._lock, self._transaction() as c:
             c.execute(
-                "UPDATE jobs SET status=?, message=?, error=?, updated=? WHERE id=?",
-                (status, message, error, time.time(), job_id),
+                "UPDATE jobs SET status=?, message=?, error=?, error_code=?, error_type=?, "
+                "updated=? WHERE id=?",
+                (status, message, error, error_code, error_type, time.time(), job_id),
             )
 
     def jobs(self, session_id: str) -> list[JobRecord]:
@@ -291,7 +318,8 @@ class Store:
         with self._lock:
             rows = self._conn.execute(
                 "SELECT id, session_id, kind, step, inputs, status, message, error, created, "
-                "updated FROM jobs WHERE session_id=? ORDER BY created, rowid",
+                "updated, error_code, error_type FROM jobs WHERE session_id=? "
+                "ORDER BY created, rowid",
                 (session_id,),
             ).fetchall()
         return [_job_record(r) for r in rows]
@@ -309,6 +337,8 @@ def _job_record(row) -> JobRecord:
         error=row[7],
         created=row[8],
         updated=row[9],
+        error_code=row[10],
+        error_type=row[11],
     )
 
 

@@ -15,6 +15,13 @@ caller's thread, with progress, cooperative cancellation and events.
 A task commits its own result: it calls ``job.finish_done(commit)``, which runs ``commit``
 under the job's lock only if no cancel was requested, so a job is cancelled or done, never
 both.
+
+A failed job says why in three fields: ``error`` (the exception's own message, ``str(exc)``),
+``error_code`` (stable and machine-readable: the exception's ``code`` attribute where it has
+one, e.g. the resection errors of :mod:`sim.resection.errors`; ``invalid_input`` for any other
+:class:`ValueError`, i.e. inputs the computation found bad; ``internal_error`` for anything
+else, a bug) and ``error_type`` (the exception's class name, only for ``internal_error``;
+details are in the server log). A job that did not fail has all three ``None``.
 """
 
 from __future__ import annotations
@@ -30,6 +37,10 @@ from dataclasses import dataclass, field
 log = logging.getLogger(__name__)
 
 FINAL_STATUSES = ("done", "failed", "cancelled", "interrupted")
+INVALID_INPUT = "invalid_input"
+"""``error_code`` of a job failed by a :class:`ValueError` without a code of its own."""
+INTERNAL_ERROR = "internal_error"
+"""``error_code`` of a job failed by an unexpected exception (not a :class:`ValueError`)."""
 
 
 class Cancelled(Exception):
@@ -49,6 +60,7 @@ class Job:
     message: str = ""
     error: str | None = None
     error_code: str | None = None
+    error_type: str | None = None
     created: float = field(default_factory=time.time)
     updated: float = field(default_factory=time.time)
     cancel_requested: bool = False
@@ -56,7 +68,8 @@ class Job:
     _finished: threading.Event = field(default_factory=threading.Event, repr=False)
 
     def to_dict(self) -> dict:
-        """JSON view: ``job_id, kind, step, status, progress (0..1), message, error``."""
+        """JSON view: ``job_id, kind, step, status, progress (0..1), message, error,
+        error_code, error_type, created, updated`` (see the module docstring)."""
         return {
             "job_id": self.id,
             "kind": self.kind,
@@ -65,6 +78,8 @@ class Job:
             "progress": self.progress,
             "message": self.message,
             "error": self.error,
+            "error_code": self.error_code,
+            "error_type": self.error_type,
             "created": self.created,
             "updated": self.updated,
         }
@@ -241,15 +256,17 @@ class SessionWorker:
             except Cancelled:
                 self._finish(job, "cancelled", "cancelled")
                 return
-            except ValueError as exc:
-                self._finish(job, "failed", "failed", str(exc), "invalid_input")
-                return
             except Exception as exc:  # noqa: BLE001 -- a failed job must not kill the worker
-                log.error("job %s failed:\n%s", job.id, traceback.format_exc())
-                self._finish(job, "failed", "failed", f"internal error: {exc!r}", "internal")
+                code, error_type = error_code_of(exc)
+                if code == INTERNAL_ERROR:
+                    log.error("job %s failed:\n%s", job.id, traceback.format_exc())
+                message = str(exc).strip() or f"{type(exc).__name__} without a message"
+                self._finish(job, "failed", "failed", message, code, error_type)
                 return
         if job.status != "done":
-            self._finish(job, "failed", "failed", "internal error: task did not commit", "internal")
+            self._finish(
+                job, "failed", "failed", "the task ended without its result", INTERNAL_ERROR
+            )
             return
         job.message = "done"
         self._on_finished(job)
@@ -263,14 +280,24 @@ class SessionWorker:
         message: str,
         error: str | None = None,
         error_code: str | None = None,
+        error_type: str | None = None,
     ) -> None:
         with job._lock:
             job.status = status
             job.message = message
             job.error = error
             job.error_code = error_code
+            job.error_type = error_type
             job.updated = time.time()
         self._persist(job)
         self._on_finished(job)
         job._finished.set()
         self._emit({"type": "job", "job": job.to_dict()})
+
+
+def error_code_of(exc: BaseException) -> tuple[str, str | None]:
+    """``(error_code, error_type)`` of a job failed by ``exc`` (see the module docstring)."""
+    if isinstance(exc, ValueError):
+        code = getattr(exc, "code", None)
+        return (code if isinstance(code, str) and code else INVALID_INPUT), None
+    return INTERNAL_ERROR, type(exc).__name__

@@ -8,6 +8,7 @@ import threading
 import time
 
 from app.worker import Job, SessionWorker
+from sim.resection.errors import SurfaceSplitError
 
 
 class Recorder:
@@ -90,28 +91,49 @@ def test_cancel_running_and_queued_jobs():
 def test_failures_are_reported_and_the_worker_goes_on():
     rec = Recorder()
     w = worker(rec)
-    bad, broken, good = job("bad"), job("broken"), job("good")
+    bad, domain, broken, good = job("bad"), job("domain"), job("broken"), job("good")
 
     def invalid(progress):
         raise ValueError("apex depth must be in [2, 40] mm")
+
+    def split(progress):
+        raise SurfaceSplitError("the volume would cut the tongue into 2 pieces")
 
     def crash(progress):
         raise RuntimeError("boom")
 
     w.submit(bad, invalid)
+    w.submit(domain, split)
     w.submit(broken, crash)
     w.submit(good, lambda progress: good.finish_done(lambda: None))
-    for j in (bad, broken, good):
+    for j in (bad, domain, broken, good):
         assert j.wait(10)
-    assert (bad.status, bad.error_code, bad.error) == (
-        "failed",
-        "invalid_input",
-        "apex depth must be in [2, 40] mm",
-    )
-    assert broken.status == "failed" and broken.error_code == "internal"
-    assert "boom" in broken.error
-    assert good.status == "done"
-    assert [s for _, s in rec.finished] == ["failed", "failed", "done"]
+    keys = ("status", "error_code", "error", "error_type")
+    assert {k: bad.to_dict()[k] for k in keys} == {
+        "status": "failed",
+        "error_code": "invalid_input",
+        "error": "apex depth must be in [2, 40] mm",
+        "error_type": None,
+    }
+    assert {k: domain.to_dict()[k] for k in keys} == {
+        "status": "failed",
+        "error_code": SurfaceSplitError.code,
+        "error": "the volume would cut the tongue into 2 pieces",
+        "error_type": None,
+    }
+    assert {k: broken.to_dict()[k] for k in keys} == {
+        "status": "failed",
+        "error_code": "internal_error",
+        "error": "boom",
+        "error_type": "RuntimeError",
+    }
+    assert {k: good.to_dict()[k] for k in keys} == {
+        "status": "done",
+        "error_code": None,
+        "error": None,
+        "error_type": None,
+    }
+    assert [s for _, s in rec.finished] == ["failed", "failed", "failed", "done"]
     w.close(5)
 
 

@@ -341,11 +341,15 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert not view.panel.build_postop.disabled  # it can be tried again
 
 
-def test_readable_error_of_worker_messages():
-    assert readable_error("fibrosis_factor: 0.5 is less than 1") == (
-        "fibrosis_factor: 0.5 is less than 1"
-    )
-    assert readable_error("internal error: StaticSolveError('no equilibrium:\\nit\\'s stuck')") == (
+def test_readable_error_of_failed_jobs():
+    bad = {"error": "fibrosis_factor: 0.5 is less than 1", "error_code": "invalid_input"}
+    assert readable_error(bad) == "fibrosis_factor: 0.5 is less than 1"
+    stuck = {
+        "error": "no equilibrium:\nit's stuck",
+        "error_code": "internal_error",
+        "error_type": "StaticSolveError",
+    }
+    assert readable_error(stuck) == (
         "no equilibrium: it's stuck (StaticSolveError; details in the server log)"
     )
-    assert "server log" in readable_error(None)
+    assert "server log" in readable_error({"error": None, "error_code": "internal_error"})

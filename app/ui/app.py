@@ -19,11 +19,9 @@ them.
 
 from __future__ import annotations
 
-import ast
 import io
 import json
 import logging
-import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,6 +36,7 @@ from app.ui import scene as draw
 from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
 from app.ui.painter import Painter
 from app.ui.panel import Panel, build_panel, set_enabled
+from app.worker import INTERNAL_ERROR
 from sim.reference import GROUPS, load_palate
 
 log = logging.getLogger(__name__)
@@ -206,7 +205,7 @@ class TabView:
             if status == "failed":
                 spec = self.specs.get(job["step"] or "")
                 title = spec.title if spec is not None else label.capitalize()
-                self.notify(f"{title} failed", readable_error(job["error"]))
+                self.notify(f"{title} failed", readable_error(job))
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
             if job["step"] == "suture":
@@ -991,27 +990,16 @@ DRAWERS: dict[str, StepDrawer] = {
 }
 
 
-_INTERNAL = re.compile(r"^internal error: (\w+)\((.*)\)$", re.DOTALL)
-
-
-def readable_error(error: str | None) -> str:
-    """A failed job's error as a notification says it: the message itself, and for an
-    unexpected error (the worker reports ``internal error: Name('message')``) the message
-    with its kind, pointing to the server log; never a traceback."""
-    if not error or not error.strip():
+def readable_error(job: dict) -> str:
+    """A failed job (its JSON dict) as a notification says it: its ``error`` message on one
+    line, and for an unexpected error (``error_code`` ``internal_error``) with its
+    ``error_type``, pointing to the server log; never a traceback."""
+    error = " ".join(str(job.get("error") or "").split())
+    if not error:
         return "the step failed without a message; see the server log"
-    match = _INTERNAL.match(error.strip())
-    if match is None:
-        return error.strip()
-    kind, args = match.groups()
-    try:
-        message = ast.literal_eval(args) if args else ""
-    except (ValueError, SyntaxError):
-        message = args
-    if isinstance(message, tuple):
-        message = "; ".join(str(m) for m in message)
-    message = " ".join(str(message).split())
-    return f"{message or 'unexpected error'} ({kind}; details in the server log)"
+    if job.get("error_code") == INTERNAL_ERROR:
+        return f"{error} ({job.get('error_type') or 'unexpected error'}; details in the server log)"
+    return error
 
 
 def travel_table(distances: dict[str, dict[str, float]]) -> str:
