@@ -146,3 +146,25 @@ def test_warp_fibre_law_agrees_with_numpy_on_every_branch(stretch):
     np.testing.assert_allclose(
         internal_forces(model, x), f_np, rtol=1e-9, atol=1e-9 * np.abs(f_np).max()
     )
+
+
+def test_kernels_split_over_threads_give_the_same_forces_and_tangent(monkeypatch):
+    """The CPU element kernels run as contiguous element ranges on several threads, each into
+    its own output; the sums equal a single launch's to round-off."""
+    from sim.fem import kernels
+
+    model, rng = _model()
+    x = _deformed(model, rng)
+    ev = Evaluator(model, "cpu")
+    monkeypatch.setenv("GLOSSPLAN_KERNEL_THREADS", "1")
+    f1, theta1, j1 = ev.forces(x)
+    k1 = ev.tangent_values(x)
+    monkeypatch.setattr(kernels, "_MIN_CHUNK", 1)
+    monkeypatch.setenv("GLOSSPLAN_KERNEL_THREADS", "3")
+    assert len(kernels._element_ranges(model.mesh.element_count, "cpu")) == 3
+    f3, theta3, j3 = ev.forces(x)
+    k3 = ev.tangent_values(x)
+    np.testing.assert_allclose(f3, f1, rtol=0, atol=1e-12 * np.abs(f1).max())
+    np.testing.assert_allclose(k3, k1, rtol=0, atol=1e-12 * np.abs(k1).max())
+    np.testing.assert_array_equal(theta3, theta1)
+    np.testing.assert_array_equal(j3, j1)

@@ -169,3 +169,28 @@ def test_unstable_excitation_raises_a_named_error():
         simulate_static(
             model, {"HG": 0.5}, options=NewtonOptions(max_iterations=1, min_load_step=0.5)
         )
+
+
+def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_state():
+    """HG at 50 % makes the tangent at rest indefinite (the active stress far exceeds the
+    passive shear stiffness). The shifted Newton iterations reach the equilibrium at full load
+    in one go, superlinearly at the end, and the state does not depend on the path: the same
+    equilibrium comes from a start at the passive solution and without Krylov directions."""
+    from sim.fem.static import NewtonOptions
+
+    model = voxel_model(141 * MM3)
+    u = model.excitation_vector({"HG": 0.5})
+    fe = fe_model(model, u, gravity=True)
+    system = EquilibriumSystem(Evaluator(fe), Loads())
+    with SparseFactor(symmetric=True) as f, pytest.raises(Exception, match="positive definite"):
+        f.factorize(system.tangent(fe.mesh.nodes)[0], definite=True)
+    res = simulate_static(model, {"HG": 0.5})
+    assert res.static.load_factors == (1.0,)
+    norms = np.array(res.static.residual_norms)
+    assert norms[-1] <= res.static.tolerance
+    assert norms[-1] / norms[-2] < 1e-2  # the last step is a Newton step near the solution
+    passive = simulate_static(model, {})
+    other = simulate_static(
+        model, {"HG": 0.5}, start=passive.x, options=NewtonOptions(krylov_iterations=0)
+    )
+    np.testing.assert_allclose(other.x, res.x, atol=1e-4 * MM)

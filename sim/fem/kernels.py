@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
@@ -338,11 +339,12 @@ def forces_kernel(
     h: HexArrays,
     m: MaterialParams,
     d: ModelArrays,
+    offset: int,
     f_out: wp.array(dtype=wp.vec3d),
     theta_out: wp.array(dtype=f64),
     jmin_out: wp.array(dtype=f64),
 ):
-    e = wp.tid()
+    e = wp.tid() + offset
     tj = element_volume_ratio(x, h, e)
     theta_out[e] = tj[0]
     jmin_out[e] = tj[1]
@@ -365,9 +367,10 @@ def tangent_kernel(
     h: HexArrays,
     m: MaterialParams,
     d: ModelArrays,
+    offset: int,
     k_out: wp.array(dtype=f64),
 ):
-    e = wp.tid()
+    e = wp.tid() + offset
     tj = element_volume_ratio(x, h, e)
     if tj[1] <= f64(0.0):
         return
@@ -458,23 +461,77 @@ def material_params(law, blemker) -> MaterialParams:
     return m
 
 
+def kernel_threads() -> int:
+    """CPU threads for the element kernels: ``$GLOSSPLAN_KERNEL_THREADS``, default the cores
+    this process may run on. Warp runs a CPU launch on the calling thread (and releases the
+    GIL), so the elements are split into this many contiguous ranges launched from as many
+    threads, each into its own output array; the outputs are summed."""
+    value = os.environ.get("GLOSSPLAN_KERNEL_THREADS")
+    if value:
+        return max(1, int(value))
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+
+
+_pool: ThreadPoolExecutor | None = None
+_MIN_CHUNK = 256  # elements: below this a second thread costs more than it saves
+
+
+def _element_ranges(count: int, device: str) -> list[tuple[int, int]]:
+    """Contiguous (offset, size) element ranges, one per kernel thread (one on a GPU)."""
+    parts = 1 if not device.startswith("cpu") else min(kernel_threads(), count // _MIN_CHUNK)
+    parts = max(parts, 1)
+    bounds = np.linspace(0, count, parts + 1).astype(int)
+    return [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def _run_ranges(launch, ranges: list[tuple[int, int]]) -> list:
+    """``launch(offset, size)`` for each range, on the worker pool when there are several."""
+    global _pool
+    if len(ranges) == 1:
+        return [launch(*ranges[0])]
+    with _lock:
+        if _pool is None or _pool._max_workers < len(ranges):  # noqa: SLF001
+            _pool = ThreadPoolExecutor(max_workers=len(ranges), thread_name_prefix="fe-kernel")
+        pool = _pool
+    return list(pool.map(lambda r: launch(*r), ranges))
+
+
 def launch_forces(x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, device: str):
     """Internal forces (N, 3), volume ratios θ (E,) and min det F (E,) as NumPy arrays."""
     n_el = h.nodes.shape[0]
-    f = wp.zeros(x.shape[0], dtype=wp.vec3d, device=device)
     theta = wp.zeros(n_el, dtype=f64, device=device)
     jmin = wp.zeros(n_el, dtype=f64, device=device)
-    wp.launch(forces_kernel, dim=n_el, inputs=[x, h, m, d], outputs=[f, theta, jmin], device=device)
-    return f.numpy(), theta.numpy(), jmin.numpy()
+
+    def launch(offset: int, size: int) -> np.ndarray:
+        f = wp.zeros(x.shape[0], dtype=wp.vec3d, device=device)
+        wp.launch(
+            forces_kernel,
+            dim=size,
+            inputs=[x, h, m, d, offset],
+            outputs=[f, theta, jmin],  # θ and det F: each element written by one range
+            device=device,
+        )
+        return f.numpy()
+
+    parts = _run_ranges(launch, _element_ranges(n_el, device))
+    return sum(parts[1:], parts[0]), theta.numpy(), jmin.numpy()
 
 
 def launch_tangent(
     x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, nnz: int, device: str
 ) -> np.ndarray:
     """(nnz,) CSR values of the tangent stiffness on the pattern that ``h.base`` encodes."""
-    k = wp.zeros(nnz, dtype=f64, device=device)
-    wp.launch(tangent_kernel, dim=h.nodes.shape[0], inputs=[x, h, m, d], outputs=[k], device=device)
-    return k.numpy()
+
+    def launch(offset: int, size: int) -> np.ndarray:
+        k = wp.zeros(nnz, dtype=f64, device=device)
+        wp.launch(tangent_kernel, dim=size, inputs=[x, h, m, d, offset], outputs=[k], device=device)
+        return k.numpy()
+
+    parts = _run_ranges(launch, _element_ranges(h.nodes.shape[0], device))
+    out = parts[0]
+    for p in parts[1:]:
+        out += p
+    return out
 
 
 def launch_fibre_unit_forces(

@@ -80,6 +80,10 @@ class SingularMatrixError(ArithmeticError):
     """The matrix could not be factorised (singular or numerically indefinite)."""
 
 
+class NotPositiveDefiniteError(SingularMatrixError):
+    """A Cholesky factorisation met a pivot that is not positive."""
+
+
 def _single_precision_iparm(mtype: int) -> np.ndarray:
     """Pardiso settings for a single-precision factorisation (iparm[27] = 1)."""
     iparm = np.zeros(64, dtype=np.int32)
@@ -170,6 +174,7 @@ class SparseFactor:
         self._spd_first = True
         self._full: sp.csr_matrix | None = None
         self.factorizations = 0
+        self.failures = 0
         self.analyses = 0
         self.reusable = False
         """Solver bookkeeping: whether the current factorisation may be reused as is."""
@@ -185,10 +190,14 @@ class SparseFactor:
             self._handles[key] = _Handle(mtype, single)
         return self._handles[key]
 
-    def factorize(self, A: sp.spmatrix, symmetric: bool | None = None) -> None:
+    def factorize(
+        self, A: sp.spmatrix, symmetric: bool | None = None, definite: bool = False
+    ) -> None:
         """Factorise A (square, CSR-convertible); reuses the symbolic analysis if A has the
         same sparsity pattern as the previous matrix of the same mode. ``symmetric``
-        switches the mode (None: keep it). Raises :class:`SingularMatrixError`."""
+        switches the mode (None: keep it). ``definite`` (symmetric only): Cholesky or
+        nothing, raising :class:`NotPositiveDefiniteError` when A is not positive definite
+        (a cheap test of definiteness). Raises :class:`SingularMatrixError`."""
         if symmetric is not None and symmetric != self.symmetric:
             self.release()
             self.symmetric = symmetric
@@ -201,8 +210,9 @@ class SparseFactor:
         if self.symmetric:
             upper = sp.triu(A, format="csr")
             upper.sort_indices()
-            first = [(SPD, True)] if self._spd_first else []
-            modes = [*first, (SYMMETRIC_INDEFINITE, True), (SYMMETRIC_INDEFINITE, False)]
+            first = [(SPD, True)] if self._spd_first or definite else []
+            rest = [(SYMMETRIC_INDEFINITE, True), (SYMMETRIC_INDEFINITE, False)]
+            modes = first if definite else [*first, *rest]
         else:
             upper, modes = A, [(UNSYMMETRIC, False)]
         error = None
@@ -212,6 +222,7 @@ class SparseFactor:
                 self.analyses += handle.factorize(upper)
             except (pypardiso.pardiso_wrapper.PyPardisoError, ValueError) as exc:
                 error = exc
+                self.failures += 1
                 continue
             if self.symmetric:  # after a Cholesky failure, skip Cholesky once
                 self._spd_first = mtype == SPD or not first
@@ -219,6 +230,8 @@ class SparseFactor:
             self.factorizations += 1
             return
         self._spd_first = True
+        if definite:
+            raise NotPositiveDefiniteError(f"the matrix is not positive definite: {error}")
         raise SingularMatrixError(f"Pardiso could not factorise the matrix: {error}") from error
 
     def solve(self, b: np.ndarray, rtol: float | None = None) -> np.ndarray:
@@ -245,6 +258,46 @@ class SparseFactor:
         if not np.all(np.isfinite(x)):
             raise SingularMatrixError("the sparse solve produced non-finite values")
         return x.reshape(b.shape)
+
+    def solve_preconditioned(
+        self, A: sp.spmatrix, b: np.ndarray, rtol: float, maxiter: int
+    ) -> tuple[np.ndarray | None, int]:
+        """x with ‖A x - b‖ <= rtol ‖b‖ by GMRES on A (another matrix of the same size, e.g.
+        a later tangent), preconditioned by the current factorisation (one single-precision
+        triangular solve per iteration, no refinement). Returns (x, iterations), or
+        (None, iterations) when GMRES does not get there in ``maxiter`` iterations: then
+        factorise A instead. Costs about 0.04 s per iteration at 16 mm^3 against ~0.6 s
+        for a factorisation."""
+        from scipy.sparse.linalg import LinearOperator, gmres
+
+        if self._active is None:
+            raise RuntimeError("no factorisation: call factorize() first")
+        b = np.asarray(b, dtype=np.float64).reshape(-1)
+        n = b.shape[0]
+        handle = self._active
+        M = LinearOperator((n, n), matvec=lambda v: handle.solve(v.reshape(n, 1)).reshape(-1))
+        count = [0]
+
+        def tick(_):
+            count[0] += 1
+
+        x, info = gmres(
+            A,
+            b,
+            rtol=rtol,
+            atol=0.0,
+            restart=maxiter,
+            maxiter=1,
+            M=M,
+            callback=tick,
+            callback_type="pr_norm",
+        )
+        if info != 0 or not np.all(np.isfinite(x)):
+            return None, count[0]
+        r = b - A @ x
+        if float(np.sqrt(r @ r)) > 10.0 * rtol * float(np.sqrt(b @ b)):
+            return None, count[0]  # GMRES's preconditioned residual was misleading
+        return x, count[0]
 
     def _refactorize_double(self) -> None:
         mtype = UNSYMMETRIC if not self.symmetric else SYMMETRIC_INDEFINITE

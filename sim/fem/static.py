@@ -16,10 +16,11 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
 from sim.fem.equilibrium import EquilibriumSystem, force_norm, inner
-from sim.fem.linear import SingularMatrixError, SparseFactor
+from sim.fem.linear import NotPositiveDefiniteError, SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
 
@@ -78,7 +79,9 @@ class StaticResult:
     """A static equilibrium. ``x`` (N, 3) m; ``volume_ratio`` (E,) θ = v/V per element;
     ``iterations``: Newton iterations over all load steps; ``residual_norms``: ‖R‖ (N) after
     each iteration (the first entry is the initial residual); ``load_factors``: the λ of each
-    converged load step; ``tangent``: solves with the tangent at ``x`` (sensitivities)."""
+    converged load step; ``tangent``: solves with the tangent at ``x`` (sensitivities);
+    ``factorizations`` (attempted, failed Cholesky tests included) and ``assemblies``: the
+    tangent factorisations and assemblies used."""
 
     x: np.ndarray
     converged: bool
@@ -88,6 +91,8 @@ class StaticResult:
     tolerance: float
     volume_ratio: np.ndarray
     tangent: TangentSolver = field(repr=False, compare=False)
+    factorizations: int = 0
+    assemblies: int = 0
 
     def solve_tangent(self, rhs: np.ndarray) -> np.ndarray:
         """K^-1 rhs with K the tangent at ``x``: see :class:`TangentSolver`."""
@@ -102,7 +107,11 @@ class NewtonOptions:
     step; ``min_load_step``: smallest load increment before giving up; ``line_search_steps``:
     most residual evaluations per line search; ``reuse_ratio``: the tangent factorisation is
     kept for the next iteration when the last full step reduced ‖R‖ by at least this factor
-    (a fresh tangent is taken as soon as a reused one makes poor progress).
+    (a fresh tangent is taken as soon as a reused one makes poor progress);
+    ``krylov_iterations``: a fresh tangent is first solved by at most this many GMRES
+    iterations to relative residual ``krylov_rtol``, preconditioned by the factorisation
+    held (a Newton direction for the price of an assembly and a few triangular solves); only
+    if that fails is the tangent factorised (0: always factorise).
     """
 
     rtol: float = 1e-6
@@ -111,6 +120,8 @@ class NewtonOptions:
     min_load_step: float = 1.0 / 256.0
     line_search_steps: int = 8
     reuse_ratio: float = 0.6
+    krylov_iterations: int = 12
+    krylov_rtol: float = 1e-3
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -157,48 +168,124 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     return best[:3]
 
 
+class _Shift:
+    """The Levenberg-Marquardt shift of the Newton matrix, K + τ D with D = |diag K|.
+
+    Far from equilibrium a muscle-loaded tangent is often indefinite (active fibre stress
+    well above the passive shear stiffness: transverse modes with negative stiffness). The
+    plain Newton step of an indefinite tangent heads for a saddle, often tens of centimetres
+    away, and the line search then crawls (step lengths of a few per cent). So a symmetric
+    tangent is factorised by Cholesky only, and when that fails it is shifted by τ D, τ
+    growing tenfold until Cholesky succeeds: a descent direction of a convex model of the
+    energy, with the step shortest along the soft modes. τ shrinks fourfold after each full
+    step (back to the last definite shift if that was too far), and is dropped below
+    ``TAU_MIN``: near equilibrium (a stable minimum, so K is
+    positive definite) the iterations are plain Newton again and converge quadratically.
+    """
+
+    TAU_MIN = 1e-4
+    TAU_MAX = 10.0
+
+    def __init__(self) -> None:
+        self.tau = 0.0
+        self.good: float | None = None  # the last τ whose matrix was positive definite
+
+    def matrix(self, K):
+        if self.tau == 0.0:
+            return K
+        return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
+
+    def factorize(self, factor: SparseFactor, K, symmetric: bool):
+        """Factorise the (shifted) Newton matrix of K; returns the matrix factorised."""
+        if not symmetric:
+            factor.factorize(K, symmetric=False)
+            return K
+        while True:
+            A = self.matrix(K)
+            try:
+                factor.factorize(A, symmetric=True, definite=True)
+                self.good = self.tau
+                return A
+            except NotPositiveDefiniteError:
+                if self.tau >= self.TAU_MAX:
+                    break
+                if self.good is not None and self.tau < self.good:
+                    self.tau = self.good  # relaxed too far: back to the last definite shift
+                else:
+                    self.tau = max(10.0 * self.tau, self.TAU_MIN)
+        self.tau = 0.0  # no shift makes it definite: the plain tangent, factorised as it is
+        factor.factorize(K, symmetric=True)
+        return K
+
+    def relax(self) -> None:
+        self.tau = 0.25 * self.tau if self.tau > self.TAU_MIN else 0.0
+
+
 def newton(system, x, lam, tol, factor, opts, norms):
     """Newton iterations on ``system`` at load factor λ from x; returns (x, converged,
     iterations). ``norms`` receives ‖R‖ per iteration. ``factor`` (a :class:`SparseFactor`)
-    is refreshed with the tangent whenever needed; on entry it may hold a factorisation to
-    reuse (``factor.reusable``)."""
+    holds the factorisation of some earlier Newton matrix, if any. The Newton matrix is the
+    tangent, shifted while it is indefinite (:class:`_Shift`). Each iteration takes its
+    direction in the cheapest way that still converges fast:
+
+    - chord: the held factorisation as is (``factor.reusable``: the last full step with it
+      reduced ‖R‖ by ``reuse_ratio``);
+    - Krylov: the Newton matrix at x, solved by GMRES preconditioned by the held
+      factorisation (``opts.krylov_iterations``);
+    - fresh: the Newton matrix at x factorised, when there is no factorisation, GMRES did not
+      converge, or a cheaper direction was not a descent direction.
+    """
 
     def residual(y):
         return system.residual(y, lam)[:2]
-
-    def jacobian(y):
-        return system.tangent(y, lam)
 
     r, valid = residual(x)
     if not valid:
         return x, False, 0
     rn = system.norm(r)
     norms.append(rn)
-    fresh = False
+    shift = _Shift()
+    need_fresh = False
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
-        if not factor.reusable:
-            K, sym = jacobian(x)
-            try:
-                factor.factorize(K, symmetric=sym)
-            except SingularMatrixError:
-                return x, False, it
-            fresh = True
-        dx = -factor.solve(r.reshape(-1), rtol=1e-8).reshape(-1, 3)  # a Newton direction
+        rhs = -r.reshape(-1)
+        if factor.reusable:
+            kind, dx = "chord", factor.solve(rhs, rtol=1e-8)
+        else:
+            K, sym = system.tangent(x, lam)
+            dx = None
+            if factor.ready and not need_fresh and opts.krylov_iterations > 0:
+                dx, _ = factor.solve_preconditioned(
+                    shift.matrix(K), rhs, rtol=opts.krylov_rtol, maxiter=opts.krylov_iterations
+                )
+            kind = "krylov"
+            if dx is None:
+                try:
+                    shift.factorize(factor, K, sym)
+                except SingularMatrixError:
+                    return x, False, it
+                kind, dx = "fresh", factor.solve(rhs, rtol=1e-8)
+        dx = dx.reshape(-1, 3)
         step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
-        progress = step is not None
-        if not progress:
-            factor.reusable = False
-            if fresh:
+        if step is None:
+            if kind == "fresh":
                 return x, False, it
+            factor.reusable, need_fresh = False, True
             continue
         alpha, r_new, rn_new = step
-        # chord steps while they pay; fresh tangents (quadratic convergence) past half budget
+        # chord steps while they pay; true Newton directions (quadratic convergence) past half
+        # the budget
         factor.reusable = (
-            alpha == 1.0 and rn_new <= opts.reuse_ratio * rn and it < opts.max_iterations // 2
+            kind != "krylov"
+            and alpha == 1.0
+            and rn_new <= opts.reuse_ratio * rn
+            and it < opts.max_iterations // 2
         )
-        fresh = False
+        if alpha == 1.0 and shift.tau > 0.0:
+            shift.relax()
+            factor.reusable = False  # the next Newton matrix has a smaller shift
+        need_fresh = False
         x, r, rn = x + alpha * dx, r_new, rn_new
         norms.append(rn)
     return x, rn <= tol, opts.max_iterations
@@ -270,4 +357,6 @@ def solve_static(
         tolerance=tol,
         volume_ratio=theta,
         tangent=TangentSolver(system, x),
+        factorizations=factor.factorizations + factor.failures,
+        assemblies=system.assemblies,
     )
