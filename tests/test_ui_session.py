@@ -27,6 +27,8 @@ from app.session import SessionManager
 from app.store import Store
 from app.ui import scene as draw
 from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui
+from app.ui.panel import suture_force_slider
+from sim.suture.stream import SutureParams
 
 CASE = with_element_volume(
     load_case(Path(__file__).resolve().parents[1] / "cases" / "patient_t1_right.json"), 141.0
@@ -144,7 +146,14 @@ def test_suture_streams_forces_towards_targets(tab):
     the force, pointing at their targets (drawn as dots); the force law makes an arrow's
     length proportional to 1 - exp(-d / l) at distance d from its target."""
     view, client, notes, _, events = tab
-    client.click(view.panel.suture)
+    p = view.panel
+    lo, hi, _, default = suture_force_slider()
+    assert (p.suture_force_n.min, p.suture_force_n.max, p.suture_force_n.value) == (lo, hi, default)
+    assert default == SutureParams().force_magnitude and not p.suture_force_n.disabled
+    force_n = 0.4  # not the default: the surgeon's choice reaches the simulation
+    client.set(p.suture_force_n, force_n)
+    wait_for(lambda: p.suture_force_n.value == force_n, "the force on the server", 10)
+    client.click(p.suture)
     forces = wait_for(
         lambda: view.scene.get_handle_by_name("/postop/suture/forces"), "the first force arrows"
     )
@@ -177,6 +186,35 @@ def test_suture_streams_forces_towards_targets(tab):
         n = len(f["force_points_mm"])
         assert np.shape(f["forces_n"]) == np.shape(f["targets_mm"]) == (n, 3)
     assert all(len(f["forces_n"]) == 0 and len(f["knots_mm"]) > 0 for f in frames[len(pulls) :])
+    # the recorded force is the slider's, and the streamed forces have that magnitude far
+    # from their targets: |f| = F (1 - exp(-d / l))
+    assert view.session.state()["steps"][-1]["inputs"]["force_n"] == force_n
+    for f in pulls[:: max(1, len(pulls) // 5)]:
+        d = np.linalg.norm(np.subtract(f["targets_mm"], f["force_points_mm"]), axis=1)
+        np.testing.assert_allclose(
+            np.linalg.norm(f["forces_n"], axis=1),
+            force_n * -np.expm1(-d / decay_mm),
+            rtol=1e-3,
+            atol=force_n / decay_mm * 2e-3,  # positions rounded to 1 um
+        )
+    assert p.suture_force_n.disabled and "undo" in p.suture_force_n.hint
+    assert not notes, notes
+
+
+def test_recorded_suture_force_shows_on_the_slider(tab):
+    """Drawing a recorded suture (as a loaded plan's is drawn) sets the pull-force slider to
+    its force, widening the range for a force below the slider's lowest."""
+    view, _, notes, _, _ = tab
+    p = view.panel
+    result = view.session.value("suture")
+    inputs = view.session.state()["steps"][-1]["inputs"]
+    lo = p.suture_force_n.min
+    view.painter.post("t", lambda: view.draw_suture(result, {**inputs, "force_n": lo / 2}))
+    idle(view)
+    assert p.suture_force_n.value == lo / 2 and p.suture_force_n.min == lo / 2
+    view.painter.post("t", lambda: view.draw_suture(result, inputs))
+    idle(view)
+    assert p.suture_force_n.value == inputs["force_n"]
     assert not notes, notes
 
 
@@ -287,6 +325,7 @@ def test_save_and_downloads(tab):
     plan = json.loads(files["glossplan-plan.json"])
     assert plan == json.loads(json.dumps(view.session.plan()))
     assert [s["step"] for s in plan["steps"]][-3:] == ["suture", "postop", "maneuvers"]
+    assert plan["steps"][-3]["inputs"]["force_n"] == 0.4  # the slider's, replayed on load
     meshes = zipfile.ZipFile(io.BytesIO(files["glossplan-meshes.zip"]))
     names = set(meshes.namelist())
     assert {"suture_surface_mm.stl", "postop_surface_mm.stl", "postop_fe_mesh_mm.vtu"} <= names

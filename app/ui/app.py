@@ -275,6 +275,11 @@ class TabView:
             done == ["preop"] and not busy,
             "undo back to the pre-op model to change the element size",
         )
+        if "suture" in done:
+            why = "the suture is recorded; undo it to change its force"
+        else:
+            why = "wait for the running step" if busy else ""
+        set_enabled(p.suture_force_n, not why, why)
         set_enabled(p.download_meshes, bool(done), "no step is done yet")
         set_enabled(p.save_plan, bool(done), "no step is done yet")
         for control in (p.fibrosis_extent_mm, p.fibrosis_stiffness):
@@ -636,7 +641,13 @@ class TabView:
         )
 
     def draw_suture(self, result, inputs: dict) -> None:
+        """The sutured surface; the pull-force slider shows the recorded force (a loaded
+        plan's own force widens the slider's range if it lies outside)."""
         p = self.panel
+        force = float(inputs["force_n"])
+        p.suture_force_n.min = min(p.suture_force_n.min, force)
+        p.suture_force_n.max = max(p.suture_force_n.max, force)
+        p.suture_force_n.value = force
         with self.client.atomic():
             self.scene.remove_by_name("/postop/suture")
             self.scene.add_frame("/postop/sutured", show_axes=False)
@@ -822,7 +833,9 @@ class TabView:
 
         @p.suture.on_click
         def _(_event) -> None:
-            self.act("suture", lambda: self.session.run_step("suture", {}, wait=False))
+            self.act(
+                "suture", lambda: self.session.run_step("suture", self.suture_inputs(), wait=False)
+            )
 
         @p.build_postop.on_click
         def _(_event) -> None:
@@ -884,6 +897,11 @@ class TabView:
         if "resection_volume" not in done:
             self.session.run_step("resection_volume", self.volume_inputs())
         self.session.run_step("resection", {}, wait=False)
+
+    def suture_inputs(self) -> dict:
+        """The suture step's inputs from the panel (the pull force, N); the other inputs
+        take the step's defaults."""
+        return {"force_n": float(self.panel.suture_force_n.value)}
 
     def _build_postop(self) -> None:
         p = self.panel

@@ -33,6 +33,21 @@ def volume_sliders() -> dict[str, tuple[float, float, float, float]]:
     return out
 
 
+SUTURE_FORCE_STEP_N = 0.01
+"""Resolution of the suture pull-force slider, N (also its lowest value)."""
+
+
+def suture_force_slider() -> tuple[float, float, float, float]:
+    """(min, max, step, default) of the suture pull-force slider, N: the suture step's own
+    range and default (:data:`app.steps.suture.INPUT_SCHEMA`; its minimum is exclusive, so
+    the slider starts one step above it)."""
+    from app.steps.suture import INPUT_SCHEMA
+
+    force = INPUT_SCHEMA["properties"]["force_n"]
+    lo = float(force["exclusiveMinimum"]) + SUTURE_FORCE_STEP_N
+    return lo, float(force["maximum"]), SUTURE_FORCE_STEP_N, float(force["default"])
+
+
 @dataclass(frozen=True)
 class Panel:
     """Handles of one tab's GUI elements."""
@@ -56,6 +71,7 @@ class Panel:
     show_handles: viser.GuiCheckboxHandle
     halfway_index: viser.GuiSliderHandle
     resect: viser.GuiButtonHandle
+    suture_force_n: viser.GuiSliderHandle
     suture: viser.GuiButtonHandle
     build_postop: viser.GuiButtonHandle
     undo_step: viser.GuiButtonHandle
@@ -134,6 +150,14 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
 
     with gui.add_folder("Plan steps"):
         resect = gui.add_button("1. Resect", icon=viser.Icon.SCISSORS)
+        force = suture_force_slider()
+        suture_force_n = gui.add_slider(
+            "Suture pull force (N)",
+            *force,
+            marks=((force[3], f"{force[3]:g}"),),
+            hint="magnitude of each point force pulling the wound's walls together; it fades "
+            "within the decay length of its target",
+        )
         suture = gui.add_button("2. Suture", icon=viser.Icon.NEEDLE)
         build_postop = gui.add_button("3. Build post-op model", icon=viser.Icon.CUBE)
         undo_step = gui.add_button("Undo last step", icon=viser.Icon.ARROW_BACK_UP)
@@ -196,6 +220,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         show_handles=show_handles,
         halfway_index=halfway_index,
         resect=resect,
+        suture_force_n=suture_force_n,
         suture=suture,
         build_postop=build_postop,
         undo_step=undo_step,
