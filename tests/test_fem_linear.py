@@ -85,24 +85,3 @@ def test_definite_factorisation_is_a_test_of_definiteness():
         f.factorize(indefinite)  # without the test: Bunch-Kaufman LDLᵀ
         np.testing.assert_allclose(indefinite @ f.solve(b), b, atol=1e-8)
     assert f.failures >= 1
-
-
-def test_gmres_preconditioned_by_an_earlier_factorisation():
-    """A factorisation of A preconditions solves with a nearby matrix B in a few GMRES
-    iterations (B = A + a low-rank change here: GMRES converges in about rank + 1); for a
-    matrix far from A it gives up within its budget instead of returning a poor answer."""
-    A = _laplacian(8, 0.05)
-    n = A.shape[0]
-    rng = np.random.default_rng(2)
-    U = sp.csr_matrix(rng.standard_normal((n, 3)) * (rng.uniform(size=(n, 1)) < 0.05))
-    B = (A + U @ U.T).tocsr()
-    b = rng.standard_normal(n)
-    with SparseFactor(symmetric=True) as f:
-        f.factorize(A)
-        # (the preconditioner is a single-precision solve: ~1e-6 is as far as it goes)
-        x, its = f.solve_preconditioned(B, b, rtol=1e-5, maxiter=12)
-        assert x is not None and its <= 6
-        assert np.linalg.norm(B @ x - b) <= 1e-4 * np.linalg.norm(b)
-        far = _laplacian(8, 3.0) + sp.diags(rng.uniform(0.0, 50.0, n))
-        x_far, its_far = f.solve_preconditioned(far.tocsr(), b, rtol=1e-10, maxiter=3)
-        assert x_far is None and its_far <= 3

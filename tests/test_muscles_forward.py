@@ -175,9 +175,7 @@ def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_sta
     """HG at 50 % makes the tangent at rest indefinite (the active stress far exceeds the
     passive shear stiffness). The shifted Newton iterations reach the equilibrium at full load
     in one go, superlinearly at the end, and the state does not depend on the path: the same
-    equilibrium comes from a start at the passive solution and without Krylov directions."""
-    from sim.fem.static import NewtonOptions
-
+    equilibrium comes from a start at the passive solution."""
     model = voxel_model(141 * MM3)
     u = model.excitation_vector({"HG": 0.5})
     fe = fe_model(model, u, gravity=True)
@@ -190,7 +188,5 @@ def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_sta
     assert norms[-1] <= res.static.tolerance
     assert norms[-1] / norms[-2] < 1e-2  # the last step is a Newton step near the solution
     passive = simulate_static(model, {})
-    other = simulate_static(
-        model, {"HG": 0.5}, start=passive.x, options=NewtonOptions(krylov_iterations=0)
-    )
-    np.testing.assert_allclose(other.x, res.x, atol=1e-4 * MM)
+    other = simulate_static(model, {"HG": 0.5}, start=passive.x)
+    np.testing.assert_allclose(other.x, res.x, atol=1e-3 * MM)  # Newton tolerance: ~0.4 um

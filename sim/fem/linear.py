@@ -259,46 +259,6 @@ class SparseFactor:
             raise SingularMatrixError("the sparse solve produced non-finite values")
         return x.reshape(b.shape)
 
-    def solve_preconditioned(
-        self, A: sp.spmatrix, b: np.ndarray, rtol: float, maxiter: int
-    ) -> tuple[np.ndarray | None, int]:
-        """x with ‖A x - b‖ <= rtol ‖b‖ by GMRES on A (another matrix of the same size, e.g.
-        a later tangent), preconditioned by the current factorisation (one single-precision
-        triangular solve per iteration, no refinement). Returns (x, iterations), or
-        (None, iterations) when GMRES does not get there in ``maxiter`` iterations: then
-        factorise A instead. Costs about 0.04 s per iteration at 16 mm^3 against ~0.6 s
-        for a factorisation."""
-        from scipy.sparse.linalg import LinearOperator, gmres
-
-        if self._active is None:
-            raise RuntimeError("no factorisation: call factorize() first")
-        b = np.asarray(b, dtype=np.float64).reshape(-1)
-        n = b.shape[0]
-        handle = self._active
-        M = LinearOperator((n, n), matvec=lambda v: handle.solve(v.reshape(n, 1)).reshape(-1))
-        count = [0]
-
-        def tick(_):
-            count[0] += 1
-
-        x, info = gmres(
-            A,
-            b,
-            rtol=rtol,
-            atol=0.0,
-            restart=maxiter,
-            maxiter=1,
-            M=M,
-            callback=tick,
-            callback_type="pr_norm",
-        )
-        if info != 0 or not np.all(np.isfinite(x)):
-            return None, count[0]
-        r = b - A @ x
-        if float(np.sqrt(r @ r)) > 10.0 * rtol * float(np.sqrt(b @ b)):
-            return None, count[0]  # GMRES's preconditioned residual was misleading
-        return x, count[0]
-
     def _refactorize_double(self) -> None:
         mtype = UNSYMMETRIC if not self.symmetric else SYMMETRIC_INDEFINITE
         handle = self._handle(mtype, False)

@@ -107,11 +107,7 @@ class NewtonOptions:
     step; ``min_load_step``: smallest load increment before giving up; ``line_search_steps``:
     most residual evaluations per line search; ``reuse_ratio``: the tangent factorisation is
     kept for the next iteration when the last full step reduced ‖R‖ by at least this factor
-    (a fresh tangent is taken as soon as a reused one makes poor progress);
-    ``krylov_iterations``: a fresh tangent is first solved by at most this many GMRES
-    iterations to relative residual ``krylov_rtol``, preconditioned by the factorisation
-    held (a Newton direction for the price of an assembly and a few triangular solves); only
-    if that fails is the tangent factorised (0: always factorise).
+    (a fresh tangent is taken as soon as a reused one makes poor progress).
     """
 
     rtol: float = 1e-6
@@ -120,8 +116,6 @@ class NewtonOptions:
     min_load_step: float = 1.0 / 256.0
     line_search_steps: int = 8
     reuse_ratio: float = 0.6
-    krylov_iterations: int = 12
-    krylov_rtol: float = 1e-3
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -177,7 +171,7 @@ class _Shift:
     away, and the line search then crawls (step lengths of a few per cent). So a symmetric
     tangent is factorised by Cholesky only, and when that fails it is shifted by τ D, τ
     growing tenfold until Cholesky succeeds: a descent direction of a convex model of the
-    energy, with the step shortest along the soft modes. τ shrinks fourfold after each full
+    energy, with the step shortest along the soft modes. τ shrinks tenfold after each full
     step (back to the last definite shift if that was too far), and is dropped below
     ``TAU_MIN``: near equilibrium (a stable minimum, so K is
     positive definite) the iterations are plain Newton again and converge quadratically.
@@ -218,22 +212,20 @@ class _Shift:
         return K
 
     def relax(self) -> None:
-        self.tau = 0.25 * self.tau if self.tau > self.TAU_MIN else 0.0
+        self.tau = 0.1 * self.tau if self.tau > self.TAU_MIN else 0.0
 
 
 def newton(system, x, lam, tol, factor, opts, norms):
     """Newton iterations on ``system`` at load factor λ from x; returns (x, converged,
     iterations). ``norms`` receives ‖R‖ per iteration. ``factor`` (a :class:`SparseFactor`)
     holds the factorisation of some earlier Newton matrix, if any. The Newton matrix is the
-    tangent, shifted while it is indefinite (:class:`_Shift`). Each iteration takes its
-    direction in the cheapest way that still converges fast:
+    tangent, shifted while it is indefinite (:class:`_Shift`). An iteration reuses the held
+    factorisation as is (a chord step) while the last full step with it reduced ‖R‖ by
+    ``reuse_ratio`` (``factor.reusable``), else factorises the Newton matrix at x.
 
-    - chord: the held factorisation as is (``factor.reusable``: the last full step with it
-      reduced ‖R‖ by ``reuse_ratio``);
-    - Krylov: the Newton matrix at x, solved by GMRES preconditioned by the held
-      factorisation (``opts.krylov_iterations``);
-    - fresh: the Newton matrix at x factorised, when there is no factorisation, GMRES did not
-      converge, or a cheaper direction was not a descent direction.
+    (GMRES on the new Newton matrix preconditioned by the held factorisation was tried and
+    measured at 16 mm^3: it needs about 12 iterations to 1e-3, which cost as much as a
+    factorisation, and it failed on half of the iterations, so it was left out.)
     """
 
     def residual(y):
@@ -245,47 +237,32 @@ def newton(system, x, lam, tol, factor, opts, norms):
     rn = system.norm(r)
     norms.append(rn)
     shift = _Shift()
-    need_fresh = False
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
-        rhs = -r.reshape(-1)
-        if factor.reusable:
-            kind, dx = "chord", factor.solve(rhs, rtol=1e-8)
-        else:
+        fresh = not factor.reusable
+        if fresh:
             K, sym = system.tangent(x, lam)
-            dx = None
-            if factor.ready and not need_fresh and opts.krylov_iterations > 0:
-                dx, _ = factor.solve_preconditioned(
-                    shift.matrix(K), rhs, rtol=opts.krylov_rtol, maxiter=opts.krylov_iterations
-                )
-            kind = "krylov"
-            if dx is None:
-                try:
-                    shift.factorize(factor, K, sym)
-                except SingularMatrixError:
-                    return x, False, it
-                kind, dx = "fresh", factor.solve(rhs, rtol=1e-8)
-        dx = dx.reshape(-1, 3)
+            try:
+                shift.factorize(factor, K, sym)
+            except SingularMatrixError:
+                return x, False, it
+        dx = factor.solve(-r.reshape(-1), rtol=1e-8).reshape(-1, 3)
         step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
         if step is None:
-            if kind == "fresh":
+            if fresh:
                 return x, False, it
-            factor.reusable, need_fresh = False, True
+            factor.reusable = False
             continue
         alpha, r_new, rn_new = step
         # chord steps while they pay; true Newton directions (quadratic convergence) past half
         # the budget
         factor.reusable = (
-            kind != "krylov"
-            and alpha == 1.0
-            and rn_new <= opts.reuse_ratio * rn
-            and it < opts.max_iterations // 2
+            alpha == 1.0 and rn_new <= opts.reuse_ratio * rn and it < opts.max_iterations // 2
         )
         if alpha == 1.0 and shift.tau > 0.0:
             shift.relax()
             factor.reusable = False  # the next Newton matrix has a smaller shift
-        need_fresh = False
         x, r, rn = x + alpha * dx, r_new, rn_new
         norms.append(rn)
     return x, rn <= tol, opts.max_iterations
