@@ -191,13 +191,15 @@ class SparseFactor:
         return self._handles[key]
 
     def factorize(
-        self, A: sp.spmatrix, symmetric: bool | None = None, definite: bool = False
+        self, A: sp.spmatrix, symmetric: bool | None = None, definite: bool | None = None
     ) -> None:
         """Factorise A (square, CSR-convertible); reuses the symbolic analysis if A has the
         same sparsity pattern as the previous matrix of the same mode. ``symmetric``
-        switches the mode (None: keep it). ``definite`` (symmetric only): Cholesky or
+        switches the mode (None: keep it). ``definite`` (symmetric only): True: Cholesky or
         nothing, raising :class:`NotPositiveDefiniteError` when A is not positive definite
-        (a cheap test of definiteness). Raises :class:`SingularMatrixError`."""
+        (a cheap test of definiteness); False: known to be indefinite, LDLᵀ straight away;
+        None: Cholesky first when the last matrix was definite. Raises
+        :class:`SingularMatrixError`."""
         if symmetric is not None and symmetric != self.symmetric:
             self.release()
             self.symmetric = symmetric
@@ -210,7 +212,8 @@ class SparseFactor:
         if self.symmetric:
             upper = sp.triu(A, format="csr")
             upper.sort_indices()
-            first = [(SPD, True)] if self._spd_first or definite else []
+            spd = definite or (definite is None and self._spd_first)
+            first = [(SPD, True)] if spd else []
             rest = [(SYMMETRIC_INDEFINITE, True), (SYMMETRIC_INDEFINITE, False)]
             modes = first if definite else [*first, *rest]
         else:

@@ -167,20 +167,24 @@ class _Shift:
 
     Far from equilibrium a muscle-loaded tangent is often indefinite (active fibre stress
     well above the passive shear stiffness: transverse modes with negative stiffness). The
-    plain Newton step of an indefinite tangent heads for a saddle, often tens of centimetres
+    plain Newton step of an indefinite tangent may head for a saddle tens of centimetres
     away, and the line search then crawls (step lengths of a few per cent). So a symmetric
-    tangent is factorised by Cholesky only, and when that fails it is shifted by τ D, τ
-    growing tenfold until Cholesky succeeds: a descent direction of a convex model of the
-    energy, with the step shortest along the soft modes. τ shrinks tenfold after each full
-    step (back to the last definite shift if that was too far), and is dropped below
-    ``TAU_MIN``: near equilibrium (a stable minimum, so K is
-    positive definite) the iterations are plain Newton again and converge quadratically.
+    tangent is factorised by Cholesky first (a cheap test of definiteness: a failing one
+    stops early). When that fails, the plain Newton step (Bunch-Kaufman LDLᵀ) is kept if no
+    node moves further than ``max_step`` (often so after a first large step under gravity);
+    otherwise the tangent is shifted by τ D, τ growing tenfold from ``TAU_MIN`` until
+    Cholesky succeeds: a descent direction of a convex model of the energy, with the step
+    shortest along the soft modes. τ shrinks tenfold after each full step (back to the last
+    definite shift if that was too far) and is dropped below ``TAU_MIN``: near equilibrium (a
+    stable minimum, so K is positive definite) the iterations are plain Newton again and
+    converge quadratically.
     """
 
     TAU_MIN = 1e-4
     TAU_MAX = 10.0
 
-    def __init__(self) -> None:
+    def __init__(self, max_step: float) -> None:
+        self.max_step = max_step
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
 
@@ -189,27 +193,36 @@ class _Shift:
             return K
         return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
 
-    def factorize(self, factor: SparseFactor, K, symmetric: bool):
-        """Factorise the (shifted) Newton matrix of K; returns the matrix factorised."""
+    def direction(self, factor: SparseFactor, K, symmetric: bool, rhs: np.ndarray):
+        """Factorise the Newton matrix of K (shifted if need be) and solve it for rhs (3N,)."""
         if not symmetric:
             factor.factorize(K, symmetric=False)
-            return K
-        while True:
-            A = self.matrix(K)
+            return factor.solve(rhs, rtol=1e-8)
+        if self.tau == 0.0:
             try:
-                factor.factorize(A, symmetric=True, definite=True)
+                factor.factorize(K, symmetric=True, definite=True)
+                return factor.solve(rhs, rtol=1e-8)
+            except NotPositiveDefiniteError:
+                factor.factorize(K, symmetric=True, definite=False)  # LDLᵀ
+                dx = factor.solve(rhs, rtol=1e-8)
+                if np.abs(dx).max() <= self.max_step:
+                    return dx
+                self.tau = self.TAU_MIN
+        while True:
+            try:
+                factor.factorize(self.matrix(K), symmetric=True, definite=True)
                 self.good = self.tau
-                return A
+                return factor.solve(rhs, rtol=1e-8)
             except NotPositiveDefiniteError:
                 if self.tau >= self.TAU_MAX:
                     break
                 if self.good is not None and self.tau < self.good:
                     self.tau = self.good  # relaxed too far: back to the last definite shift
                 else:
-                    self.tau = max(10.0 * self.tau, self.TAU_MIN)
+                    self.tau = 10.0 * self.tau
         self.tau = 0.0  # no shift makes it definite: the plain tangent, factorised as it is
-        factor.factorize(K, symmetric=True)
-        return K
+        factor.factorize(K, symmetric=True, definite=False)
+        return factor.solve(rhs, rtol=1e-8)
 
     def relax(self) -> None:
         self.tau = 0.1 * self.tau if self.tau > self.TAU_MIN else 0.0
@@ -236,7 +249,8 @@ def newton(system, x, lam, tol, factor, opts, norms):
         return x, False, 0
     rn = system.norm(r)
     norms.append(rn)
-    shift = _Shift()
+    nodes = system.model.mesh.nodes
+    shift = _Shift(max_step=0.1 * float(np.linalg.norm(np.ptp(nodes, axis=0))))
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
@@ -244,10 +258,12 @@ def newton(system, x, lam, tol, factor, opts, norms):
         if fresh:
             K, sym = system.tangent(x, lam)
             try:
-                shift.factorize(factor, K, sym)
+                dx = shift.direction(factor, K, sym, -r.reshape(-1))
             except SingularMatrixError:
                 return x, False, it
-        dx = factor.solve(-r.reshape(-1), rtol=1e-8).reshape(-1, 3)
+        else:
+            dx = factor.solve(-r.reshape(-1), rtol=1e-8)
+        dx = dx.reshape(-1, 3)
         step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
         if step is None:
             if fresh:
