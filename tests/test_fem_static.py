@@ -109,6 +109,14 @@ def test_sensitivity_to_excitation_matches_finite_differences():
     res = solve_static(model, options=NewtonOptions(rtol=1e-10))
     G = fibre_force_matrix(model, fibre_force_per_excitation(model, res.x))
     dx = res.solve_tangent(G.toarray())  # (3N, M)
+    # refined from Newton's last factorisation instead of a new one: the same solve
+    kept = solve_static(model, options=NewtonOptions(rtol=1e-10), keep_factor=True)
+    assert kept.tangent._nearby is not None
+    np.testing.assert_allclose(
+        kept.solve_tangent(G.toarray()), dx, rtol=1e-7, atol=1e-9 * np.abs(dx).max()
+    )
+    assert kept.tangent._factor is None  # refinement was enough: nothing factorised anew
+    kept.tangent.release()
     h = 1e-4
     for k in (0, 3):
         u = fib.excitation.copy()

@@ -262,6 +262,32 @@ class SparseFactor:
             raise SingularMatrixError("the sparse solve produced non-finite values")
         return x.reshape(b.shape)
 
+    def solve_nearby(
+        self, A: sp.spmatrix, b: np.ndarray, rtol: float, iterations: int = 8
+    ) -> np.ndarray | None:
+        """A^-1 b for a matrix A near the factorised one (e.g. the tangent one Newton step
+        after the last factorisation) by iterative refinement against A preconditioned by the
+        factorisation, to relative residual ``rtol`` per column within ``iterations`` steps;
+        None if it does not get there or a step gains less than a factor 5 (then factorise
+        A)."""
+        if self._active is None:
+            raise RuntimeError("no factorisation: call factorize() first")
+        b = np.asarray(b, dtype=np.float64)
+        rhs = b.reshape(b.shape[0], -1)
+        scale = np.maximum(_column_norms(rhs), np.finfo(float).tiny)
+        x = self._active.solve(rhs)
+        last = np.inf
+        for _ in range(iterations):
+            r = rhs - A @ x
+            worst = float(np.max(_column_norms(r) / scale))
+            if worst <= rtol:
+                return x.reshape(b.shape) if np.all(np.isfinite(x)) else None
+            if not worst < 0.2 * last:  # too slow (or diverging): factorising A is cheaper
+                return None
+            last = worst
+            x = x + self._active.solve(r)
+        return None
+
     def _refactorize_double(self) -> None:
         mtype = UNSYMMETRIC if not self.symmetric else SYMMETRIC_INDEFINITE
         handle = self._handle(mtype, False)

@@ -43,10 +43,13 @@ class TangentSolver:
     :func:`sim.fem.assembly.fibre_force_matrix`. Rows of fixed DOFs are zero. Thread-safe.
     """
 
-    def __init__(self, system: EquilibriumSystem, x: np.ndarray) -> None:
+    def __init__(
+        self, system: EquilibriumSystem, x: np.ndarray, nearby: SparseFactor | None = None
+    ) -> None:
         self._system = system
         self._x = x
         self._factor: SparseFactor | None = None
+        self._nearby = nearby  # Newton's last factorisation, of a tangent near K(x)
         self._lock = threading.Lock()
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -57,21 +60,31 @@ class TangentSolver:
             raise ValueError(f"right-hand side must be (3N,), (3N, k) or (N, 3); got {rhs.shape}")
         flat = rhs.reshape(n, -1)
         free = self._system.disc.free_dofs
+        flat = np.where(free[:, None], flat, 0.0)
         with self._lock:
+            out = None
             if self._factor is None:
                 K, sym = self._system.tangent(self._x, 1.0)
-                factor = SparseFactor(symmetric=sym)
-                factor.factorize(K)
-                self._factor = factor
-            out = self._factor.solve(np.where(free[:, None], flat, 0.0))
+                if self._nearby is not None:  # refine against K with Newton's factorisation
+                    out = self._nearby.solve_nearby(K, flat, rtol=self._nearby.refine_rtol)
+                    self._nearby.release()
+                    self._nearby = None
+                if out is None:
+                    factor = SparseFactor(symmetric=sym)
+                    factor.factorize(K)
+                    self._factor = factor
+            if out is None:
+                out = self._factor.solve(flat)
         out[~free] = 0.0
         return out.reshape(rhs.shape)
 
     def release(self) -> None:
+        """Free the factorisations held (solves after this factorise again)."""
         with self._lock:
-            if self._factor is not None:
-                self._factor.release()
-                self._factor = None
+            for f in (self._factor, self._nearby):
+                if f is not None:
+                    f.release()
+            self._factor = self._nearby = None
 
 
 @dataclass(frozen=True)
@@ -292,11 +305,16 @@ def solve_static(
     options: NewtonOptions | None = None,
     device: str | None = None,
     raise_on_failure: bool = True,
+    keep_factor: bool = False,
 ) -> StaticResult:
     """Static equilibrium of ``model`` under ``loads`` (default: gravity only).
 
     ``x0`` (N, 3) m: initial positions (default: rest); fixed nodes keep their ``x0``
     positions. ``device``: Warp device (default ``$GLOSSPLAN_DEVICE`` or ``"cpu"``).
+    ``keep_factor``: hand Newton's last factorisation to the result's tangent solver, whose
+    first solve then refines against the tangent at ``x`` with it instead of factorising
+    anew (when the result is used for sensitivities; it holds the factor's memory until
+    ``result.tangent.release()`` or garbage collection).
     Raises :class:`StaticSolveError` when no equilibrium is found (unless
     ``raise_on_failure=False``: then the result has ``converged=False`` and the last
     converged load step's state).
@@ -339,7 +357,10 @@ def solve_static(
                     raise StaticSolveError(message, done, tuple(norms))
                 break
     finally:
-        factor.release()
+        attempts = factor.factorizations + factor.failures
+        kept = keep_factor and done >= 1.0 and factor.ready
+        if not kept:
+            factor.release()
     _, _, theta = system.residual(x, 1.0)
     return StaticResult(
         x=x,
@@ -349,7 +370,7 @@ def solve_static(
         load_factors=tuple(steps),
         tolerance=tol,
         volume_ratio=theta,
-        tangent=TangentSolver(system, x),
-        factorizations=factor.factorizations + factor.failures,
+        tangent=TangentSolver(system, x, nearby=factor if kept else None),
+        factorizations=attempts,
         assemblies=system.assemblies,
     )

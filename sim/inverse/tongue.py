@@ -134,7 +134,12 @@ class TongueTracking:
         excitations = dict(zip(self.model.bundle_names, u.tolist(), strict=True))
         try:
             return simulate_static(
-                self.model, excitations, gravity=self.gravity, start=start, options=self.newton
+                self.model,
+                excitations,
+                gravity=self.gravity,
+                start=start,
+                options=self.newton,
+                keep_factor=True,  # the sensitivities refine with Newton's last factorisation
             )
         except MuscleSolveError as exc:
             raise ForwardSolveError(str(exc)) from exc
@@ -182,6 +187,7 @@ class TongueTracking:
         u = self.bundle_excitation(a)
         G = self.force_per_excitation(x, u) @ self._C  # (3N, m)
         dxda = result.static.solve_tangent(G).reshape(-1, 3, len(self.controls))
+        result.static.tangent.release()
         weights = self.points.weights  # (P, 8)
         nodes = self.points.node_indices(self.model.mesh.hexes)  # (P, 8)
         sens = np.einsum("pk,pkdm->pdm", weights, dxda[nodes])

@@ -374,10 +374,12 @@ def simulate_static(
     start: np.ndarray | None = None,
     device: str | None = None,
     options=None,
+    keep_factor: bool = False,
 ) -> MuscleResult:
     """Static equilibrium of ``model`` under the named excitations (module docstring), with
     gravity unless ``gravity=False``. ``start`` (N, 3): initial positions (e.g. the passive
-    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions`. Raises
+    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions`.
+    ``keep_factor``: see :func:`sim.fem.static.solve_static` (for sensitivities). Raises
     :class:`ExcitationError` for bad excitations and :class:`MuscleSolveError` when no
     equilibrium is found."""
     from sim.fem.loads import Loads
@@ -387,7 +389,14 @@ def simulate_static(
     fe = fe_model(model, u, gravity)
     terms = string_terms(model, u)
     try:
-        res = solve_static(fe, Loads(forces=terms), x0=start, options=options, device=device)
+        res = solve_static(
+            fe,
+            Loads(forces=terms),
+            x0=start,
+            options=options,
+            device=device,
+            keep_factor=keep_factor,
+        )
     except StaticSolveError as exc:
         active = {n: float(v) for n, v in zip(model.bundle_names, u, strict=True) if v > 0}
         raise MuscleSolveError(
