@@ -7,7 +7,8 @@ Cases (goal from issue 4):
 
 The model (mesh, muscle field, element muscles) is built first (``setup_s``, cached field
 included), then the static solve from rest is timed ``--repeats`` times (median reported;
-Warp kernels already compiled by a warm-up solve).
+Warp kernels already compiled by the passive solve), and the same solve started from the
+passive equilibrium (``from_passive_*``: how the planner runs it, the rest shape being known).
 
     python benchmarks/bench_muscles.py [--muscle GGP] [--device cpu|cuda] [--repeats 3] [--quick]
 """
@@ -31,14 +32,22 @@ def run_case(kind: str, element_volume_mm3: float, muscle: str, device: str, rep
     model = tongue_model(kind, element_volume_mm3 * 1e-9 if kind == "voxel" else None)
     _ = model.discretization
     setup = time.perf_counter() - t0
-    simulate_static(model, {}, device=device)  # warm-up: compiles or loads the kernels
+    passive = simulate_static(model, {}, device=device)  # also compiles or loads the kernels
     runs, res = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
         res = simulate_static(model, {muscle: 0.5}, device=device)
         runs.append(time.perf_counter() - t0)
+    warm, warm_res = [], None  # as the planner runs it: from the passive equilibrium it shows
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        warm_res = simulate_static(model, {muscle: 0.5}, start=passive.x, device=device)
+        warm.append(time.perf_counter() - t0)
     tip0 = model.tip_position(model.mesh.nodes)
     return {
+        "from_passive_median_s": statistics.median(warm),
+        "from_passive_runs_s": warm,
+        "from_passive_newton_iterations": warm_res.iterations,
         "elements": model.mesh.element_count,
         "fibre_entries": len(model.fibres),
         "string_segments": len(model.strings.strings.segments),
@@ -46,6 +55,7 @@ def run_case(kind: str, element_volume_mm3: float, muscle: str, device: str, rep
         "median_s": statistics.median(runs),
         "runs_s": runs,
         "newton_iterations": res.iterations,
+        "factorizations": res.static.factorizations,
         "load_steps": len(res.static.load_factors),
         "tip_displacement_mm": ((res.tip - tip0) * 1e3).tolist(),
     }

@@ -54,6 +54,7 @@ def _run_case(
         if case.endswith("static"):
             res = solve_static(model, device=device)
             iterations = res.iterations
+            extra = {"factorizations": res.factorizations, "assemblies": res.assemblies}
         else:
             iterations, steps = 0, 0
             for state in simulate(model, duration=seconds, device=device):
