@@ -7,7 +7,9 @@ the increment falls below ``min_load_step`` it raises :class:`StaticSolveError` 
 an unconverged result with ``raise_on_failure=False``).
 
 Convergence: ‖R‖ <= rtol · max(‖R(x0; λ=1)‖, ‖f_gravity‖) + atol, the 2-norm over the free
-DOFs, in newtons.
+DOFs, in newtons. Where the tangent is indefinite (muscles far from their equilibrium), the
+Newton matrix is shifted towards its diagonal until it is positive definite (see
+:class:`_Shift`), so steps stay short instead of heading for a distant saddle.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class TangentSolver:
     For a parameter p that changes the applied force by g = ∂f/∂p ((3N,) or (N, 3)),
     dx/dp = ``solve(g)``; e.g. fibre excitations: g = column k of
     :func:`sim.fem.assembly.fibre_force_matrix`. Rows of fixed DOFs are zero. Thread-safe.
+    ``nearby``: a factorisation of a matrix near K (Newton's last), used for the first solve
+    by iterative refinement against K; if that converges slowly, K is factorised.
     """
 
     def __init__(
