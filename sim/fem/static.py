@@ -9,7 +9,7 @@ an unconverged result with ``raise_on_failure=False``).
 Convergence: ‖R‖ <= rtol · max(‖R(x0; λ=1)‖, ‖f_gravity‖) + atol, the 2-norm over the free
 DOFs, in newtons. Where the tangent is indefinite (muscles far from their equilibrium), the
 Newton matrix is shifted towards its diagonal until it is positive definite (see
-:class:`_Shift`), so steps stay short instead of heading for a distant saddle.
+:class:`NewtonShift`), so steps stay short instead of heading for a distant saddle.
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     return best[:3]
 
 
-class _Shift:
+class NewtonShift:
     """The Levenberg-Marquardt shift of the Newton matrix, K + τ D with D = |diag K|.
 
     Far from equilibrium a muscle-loaded tangent is often indefinite (active fibre stress
@@ -205,23 +205,31 @@ class _Shift:
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
 
+    @classmethod
+    def for_mesh(cls, mesh) -> NewtonShift:
+        """With ``max_step`` a tenth of the diagonal of the mesh's bounding box."""
+        return cls(max_step=0.1 * float(np.linalg.norm(np.ptp(mesh.nodes, axis=0))))
+
     def matrix(self, K):
         if self.tau == 0.0:
             return K
         return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
 
-    def direction(self, factor: SparseFactor, K, symmetric: bool, rhs: np.ndarray):
-        """Factorise the Newton matrix of K (shifted if need be) and solve it for rhs (3N,)."""
+    def direction(
+        self, factor: SparseFactor, K, symmetric: bool, rhs: np.ndarray, rtol: float = 1e-8
+    ):
+        """Factorise the Newton matrix of K (shifted if need be) and solve it for rhs (3N,)
+        to relative residual ``rtol``."""
         if not symmetric:
             factor.factorize(K, symmetric=False)
-            return factor.solve(rhs, rtol=1e-8)
+            return factor.solve(rhs, rtol=rtol)
         if self.tau == 0.0:
             try:
                 factor.factorize(K, symmetric=True, definite=True)
-                return factor.solve(rhs, rtol=1e-8)
+                return factor.solve(rhs, rtol=rtol)
             except NotPositiveDefiniteError:
                 factor.factorize(K, symmetric=True, definite=False)  # LDLᵀ
-                dx = factor.solve(rhs, rtol=1e-8)
+                dx = factor.solve(rhs, rtol=rtol)
                 if np.abs(dx).max() <= self.max_step:
                     return dx
                 self.tau = self.TAU_MIN
@@ -229,7 +237,7 @@ class _Shift:
             try:
                 factor.factorize(self.matrix(K), symmetric=True, definite=True)
                 self.good = self.tau
-                return factor.solve(rhs, rtol=1e-8)
+                return factor.solve(rhs, rtol=rtol)
             except NotPositiveDefiniteError:
                 if self.tau >= self.TAU_MAX:
                     break
@@ -239,7 +247,7 @@ class _Shift:
                     self.tau = 10.0 * self.tau
         self.tau = 0.0  # no shift makes it definite: the plain tangent, factorised as it is
         factor.factorize(K, symmetric=True, definite=False)
-        return factor.solve(rhs, rtol=1e-8)
+        return factor.solve(rhs, rtol=rtol)
 
     def relax(self) -> None:
         self.tau = 0.1 * self.tau if self.tau > self.TAU_MIN else 0.0
@@ -249,7 +257,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
     """Newton iterations on ``system`` at load factor λ from x; returns (x, converged,
     iterations). ``norms`` receives ‖R‖ per iteration. ``factor`` (a :class:`SparseFactor`)
     holds the factorisation of some earlier Newton matrix, if any. The Newton matrix is the
-    tangent, shifted while it is indefinite (:class:`_Shift`). An iteration reuses the held
+    tangent, shifted while it is indefinite (:class:`NewtonShift`). An iteration reuses the held
     factorisation as is (a chord step) while the last full step with it reduced ‖R‖ by
     ``reuse_ratio`` (``factor.reusable``), else factorises the Newton matrix at x.
 
@@ -266,8 +274,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
         return x, False, 0
     rn = system.norm(r)
     norms.append(rn)
-    nodes = system.model.mesh.nodes
-    shift = _Shift(max_step=0.1 * float(np.linalg.norm(np.ptp(nodes, axis=0))))
+    shift = NewtonShift.for_mesh(system.model.mesh)
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
