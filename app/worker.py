@@ -297,7 +297,9 @@ class SessionWorker:
 
 def error_code_of(exc: BaseException) -> tuple[str, str | None]:
     """``(error_code, error_type)`` of a job failed by ``exc`` (see the module docstring)."""
+    code = getattr(exc, "code", None)
+    if isinstance(code, str) and code:  # a domain failure that names itself (e.g. no_equilibrium)
+        return code, None
     if isinstance(exc, ValueError):
-        code = getattr(exc, "code", None)
-        return (code if isinstance(code, str) and code else INVALID_INPUT), None
+        return INVALID_INPUT, None
     return INTERNAL_ERROR, type(exc).__name__

@@ -181,3 +181,23 @@ def test_idle_thread_ends_and_restarts():
     w.submit(second, lambda p: second.finish_done(lambda: None))
     assert second.wait(10) and second.status == "done"
     w.close(5)
+
+
+def test_domain_failures_keep_their_own_code_whatever_their_class():
+    """A solver that finds no equilibrium or a hole that cannot be closed is a result of the
+    plan, not a bug: its code reaches the client; other failures are invalid input or
+    internal."""
+    from app.worker import INTERNAL_ERROR, INVALID_INPUT, error_code_of
+    from sim.fem.dynamics import DynamicSolveError
+    from sim.fem.static import StaticSolveError
+    from sim.muscles.model import MuscleSolveError
+    from sim.suture.close import CloseError
+    from sim.suture.targets import WoundError
+
+    assert error_code_of(StaticSolveError("no", 0.5, ())) == ("no_equilibrium", None)
+    assert error_code_of(MuscleSolveError("no")) == ("no_equilibrium", None)
+    assert error_code_of(DynamicSolveError("no")) == ("time_step_failed", None)
+    assert error_code_of(CloseError("no")) == ("hole_not_closed", None)
+    assert error_code_of(WoundError("no")) == ("unsuturable_wound", None)
+    assert error_code_of(ValueError("bad")) == (INVALID_INPUT, None)
+    assert error_code_of(KeyError("x")) == (INTERNAL_ERROR, "KeyError")

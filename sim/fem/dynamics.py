@@ -46,6 +46,8 @@ from sim.fem.static import line_search
 class DynamicSolveError(RuntimeError):
     """A time step's Newton iterations did not converge."""
 
+    code = "time_step_failed"
+
 
 @dataclass(frozen=True)
 class DynamicState:

@@ -31,6 +31,8 @@ class StaticSolveError(RuntimeError):
     """Newton's method could not find equilibrium; ``load_factor`` is the largest load
     fraction reached, ``residual_norms`` the history."""
 
+    code = "no_equilibrium"
+
     def __init__(self, message: str, load_factor: float, residual_norms: tuple[float, ...]):
         super().__init__(message)
         self.load_factor = load_factor

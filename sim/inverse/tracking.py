@@ -43,6 +43,8 @@ class InverseError(ValueError):
 class ForwardSolveError(RuntimeError):
     """A forward model could not find the equilibrium for the excitations it was given."""
 
+    code = "no_equilibrium"
+
 
 @dataclass(frozen=True)
 class Response:

@@ -311,6 +311,8 @@ def tongue_model(kind: str, element_volume: float | None = None) -> TongueModel:
 class MuscleSolveError(RuntimeError):
     """No equilibrium was found for these excitations (the model is unstable there)."""
 
+    code = "no_equilibrium"
+
 
 @dataclass(frozen=True)
 class MuscleResult:

@@ -23,6 +23,8 @@ from sim.intersections import count_self_intersections
 class CloseError(RuntimeError):
     """The hole could not be closed into a valid surface."""
 
+    code = "hole_not_closed"
+
 
 @dataclass(frozen=True)
 class ClosedSurface:

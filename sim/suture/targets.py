@@ -26,6 +26,8 @@ import numpy as np
 class WoundError(ValueError):
     """The wound description cannot be sutured (too few points, degenerate closure line)."""
 
+    code = "unsuturable_wound"
+
 
 @dataclass(frozen=True)
 class SuturePlane:
