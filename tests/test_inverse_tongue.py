@@ -61,12 +61,12 @@ def test_recovers_the_excitations_of_a_forward_solution(tongue):
 
 def test_unreachable_target_is_flagged_with_the_closest_configuration(tongue):
     model, passive = tongue
-    reached = forward_tracked(model, {"SL": 0.08}, start=passive)  # the tip moves ~25 mm
+    reached = forward_tracked(model, {"SL": 0.15}, start=passive)
     target = reached + np.array([0.0, 0.015, 0.0])  # 15 mm to the side: SL is symmetric
     result = tongue_inverse(model, target, muscles=("SL",), start=passive)
     assert not result.reachable and result.status == "unreachable"
     assert result.iterations < 10
-    assert result.excitations["SL"] == pytest.approx(0.08, abs=0.02)
+    assert result.excitations["SL"] == pytest.approx(0.15, abs=0.02)
     assert result.residual == pytest.approx(0.015, abs=0.5e-3)
 
 

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from sim.fem.static import NewtonOptions
 from sim.hexmesh import EmbeddedPoints, HexMesh
 from sim.inverse import ForwardSolveError, InverseOptions, InverseResult
 from sim.reference import GROUPS, ReferenceModel, load_reference
@@ -336,10 +335,8 @@ def reference_comparison(
     return ReferenceComparison(tuple(results), failed, element_volume, gravity, options.tolerance)
 
 
-CALIBRATION_FACTOR_BOUNDS = (0.05, 20.0)
-"""Smallest and largest factor on a group's equal-work stress (above ~20 the Blemker passive
-stress of a bundle, which grows with it, stiffens the tongue so much that solves of other
-groups slow down or fail)."""
+CALIBRATION_FACTOR_BOUNDS = (0.05, 50.0)
+"""Smallest and largest factor on a group's equal-work stress."""
 
 CALIBRATION_TOLERANCE = 0.03
 """Relative error of the along-reference displacement component at which a group is matched."""
@@ -349,10 +346,6 @@ CALIBRATION_MAX_SOLVES = 6
 
 MAX_LOG_STEP = np.log(8.0)
 """Largest change of log(factor) in one secant step."""
-
-CALIBRATION_NEWTON = NewtonOptions(min_load_step=1.0 / 16.0)
-"""Newton settings of the calibration's solves: a factor that needs load steps below 1/16 to
-reach equilibrium counts as unstable (the search steps back instead of ramping on)."""
 
 
 @dataclass(frozen=True)
@@ -452,9 +445,7 @@ def calibrate_group(
         sig = scaled_sigma_max(equal_work, voxel.bundle_names, {**factors, g: float(np.exp(s))})
         model = voxel.with_sigma_max(sig)
         try:
-            x = simulate_static(
-                model, {g: level}, gravity=gravity, start=voxel_passive, options=CALIBRATION_NEWTON
-            ).x
+            x = simulate_static(model, {g: level}, gravity=gravity, start=voxel_passive).x
         except MuscleSolveError:
             return None
         return points.positions(hexes, x) - y0
@@ -466,11 +457,6 @@ def calibrate_group(
     if all(b in STRING_BUNDLES_VOXEL for b in bundles):  # no element stress to calibrate
         return result(s0, np.full_like(d_ref, np.nan), "string muscle")
     d0 = evaluate(s0)
-    for _ in range(2):  # no equilibrium at the starting factor: start lower
-        if d0 is not None or s0 <= lo:
-            break
-        s0 = max(s0 - np.log(4.0), lo)
-        d0 = evaluate(s0)
     if d0 is None:
         raise ForwardSolveError(f"voxel model: no equilibrium for {g} at {level} (factor {k0})")
     r0 = _along_ratio(d0, d_ref)
@@ -544,11 +530,7 @@ def calibrate_muscles(
     equal_work = equal_work_sigma_max()
     base = voxel_model(element_volume)
     names = base.bundle_names
-    lo, hi = CALIBRATION_FACTOR_BOUNDS
-    factors = {
-        g: float(np.clip(k, lo, hi)) for g, k in (initial_factors or {}).items() if g in GROUPS
-    }
-    start = ", ".join(f"{g} {k:.4g}" for g, k in factors.items())
+    factors = {g: float(k) for g, k in (initial_factors or {}).items() if g in GROUPS}
     results: dict[str, GroupCalibration] = {}
     passive = None
     for sweep in range(sweeps):
@@ -561,19 +543,12 @@ def calibrate_muscles(
                 responses[g], model, equal_work, factors, voxel_passive=passive, gravity=gravity
             )
             factors[g] = results[g].factor
-            if progress:
-                r = results[g]
-                progress(
-                    f"  {g}: factor {r.factor:.3f}, along-ratio {r.ratio:.3f} "
-                    f"({r.status}, {r.solves} solves)"
-                )
             model = base.with_sigma_max(scaled_sigma_max(equal_work, names, factors))
     method = (
         f"equal work x one factor per group, matched to the reference model's response at "
         f"the reference excitation ({sweeps} Gauss-Seidel sweep(s) of secant steps on "
-        f"log(factor), relative tolerance {CALIBRATION_TOLERANCE:g}, factors in "
-        f"[{lo:g}, {hi:g}], gravity {'on' if gravity else 'off'}, starting from "
-        f"{start or 'equal work'}): sim.studies.reference_comparison.calibrate_muscles"
+        f"log(factor), relative tolerance {CALIBRATION_TOLERANCE:g}, gravity "
+        f"{'on' if gravity else 'off'}): sim.studies.reference_comparison.calibrate_muscles"
     )
     calibration = MuscleCalibration(
         bundle_names=names,
