@@ -94,8 +94,7 @@ def _run_element_size(args) -> int:
     return 0
 
 
-def _add_reference_comparison(p) -> None:
-    _add_out(p)
+def _add_element_volume(p) -> None:
     p.add_argument(
         "--element-volume",
         type=float,
@@ -103,20 +102,29 @@ def _add_reference_comparison(p) -> None:
         metavar="MM3",
         help="element volume of the voxel model in mm^3 (default 16)",
     )
+
+
+def _element_volume(args) -> float:
+    """``--element-volume`` in m^3, checked."""
+    if not args.element_volume > 0:
+        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    return args.element_volume * 1e-9
+
+
+def _add_reference_comparison(p) -> None:
+    _add_out(p)
+    _add_element_volume(p)
     _add_muscle_options(p)
 
 
 def _run_reference_comparison(args) -> int:
     from sim.studies.reference_comparison import reference_comparison, write_outputs
 
-    if not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    volume = _element_volume(args)
     groups = _groups(args.groups)
     out = _out_dir(args.out)
     log = None if args.json else (lambda g: print(f"  comparing {g}", flush=True))
-    study = reference_comparison(
-        groups, args.element_volume * 1e-9, gravity=not args.no_gravity, progress=log
-    )
+    study = reference_comparison(groups, volume, gravity=not args.no_gravity, progress=log)
     write_outputs(study, out)
     summary = study.to_json()
     if args.json:
@@ -135,14 +143,8 @@ def _run_reference_comparison(args) -> int:
 
 
 def _add_calibrate_muscles(p) -> None:
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
-    p.add_argument(
-        "--element-volume",
-        type=float,
-        default=16.0,
-        metavar="MM3",
-        help="element volume of the voxel model in mm^3 (default 16)",
-    )
+    _add_out(p)
+    _add_element_volume(p)
     p.add_argument("--sweeps", type=int, default=2, help="Gauss-Seidel sweeps (default 2)")
     p.add_argument(
         "--initial",
@@ -157,8 +159,7 @@ def _run_calibrate_muscles(args) -> int:
     from sim.muscles.calibration import CALIBRATION_PATH, load_calibration, write_calibration
     from sim.studies.reference_comparison import calibrate_muscles
 
-    if not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    volume = _element_volume(args)
     if args.sweeps < 1:
         raise ValueError(f"--sweeps must be at least 1, got {args.sweeps}")
     initial = load_calibration(args.initial).factors if args.initial else None
@@ -167,7 +168,7 @@ def _run_calibrate_muscles(args) -> int:
         raise ValueError(f"--out {out} exists and is not a folder")
     log = None if args.json else (lambda msg: print(f"  {msg}", flush=True))
     calibration, _ = calibrate_muscles(
-        args.element_volume * 1e-9, sweeps=args.sweeps, initial_factors=initial, progress=log
+        volume, sweeps=args.sweeps, initial_factors=initial, progress=log
     )
     out.mkdir(parents=True, exist_ok=True)
     path = write_calibration(calibration, out / CALIBRATION_PATH.name)
