@@ -65,7 +65,6 @@ def parse_muscles(text: str | None) -> tuple[str, ...] | None:
 
 def run(args) -> int:
     from sim.inverse.tongue import tongue_inverse
-
     from sim.muscles.model import voxel_model
 
     target = parse_target_mm(args.target_mm)

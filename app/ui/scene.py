@@ -21,6 +21,7 @@ import trimesh
 import viser
 
 from app.ui.muscle_glyphs import GROUP_COLOURS, MuscleGlyphs, group_of, z_to_direction_wxyz
+from sim.spatial import ray_locations
 
 MM_PER_M = 1e3
 """Scene units (mm) per metre."""
@@ -291,7 +292,7 @@ def ray_hit(surface: trimesh.Trimesh, origin_mm, direction) -> tuple[np.ndarray,
     face it hits; ``None`` if the ray misses."""
     origin = to_m(origin_mm).reshape(1, 3)
     d = np.asarray(direction, dtype=float).reshape(1, 3)
-    locations, _, tri = surface.ray.intersects_location(origin, d, multiple_hits=True)
+    locations, _, tri = ray_locations(surface, origin, d)
     if len(locations) == 0:
         return None
     k = int(np.argmin(np.linalg.norm(locations - origin, axis=1)))

@@ -38,6 +38,7 @@ from sim.resection.errors import (
 )
 from sim.resection.frozen import readonly
 from sim.resection.winding import winding_numbers
+from sim.spatial import build_tree, closest_point
 
 SNAP_TOLERANCE = 0.002
 """Largest distance (m) of a delineation point from the surface."""
@@ -88,7 +89,7 @@ def surface_index(surface: trimesh.Trimesh) -> SurfaceIndex:
     pos = np.minimum(pos, len(key) - 1)
     found = key[order][pos] == twin_key
     twin = np.where(found, order[pos] // 3, -1).reshape(-1, 3)
-    surface.triangles_tree  # noqa: B018 -- build trimesh's cached r-tree for snapping now
+    build_tree(surface)  # for snapping, now
     centroids = np.asarray(surface.triangles_center, dtype=float)
     return SurfaceIndex(
         surface=surface,
@@ -150,7 +151,7 @@ def snap_to_surface(
         raise DegenerateChainError(
             f"delineation points must be finite (n, 3) coordinates, got shape {points.shape}"
         )
-    closest, distance, face = trimesh.proximity.closest_point(surface, points)
+    closest, distance, face = closest_point(surface, points)
     far = np.flatnonzero(distance > tolerance)
     if far.size:
         listing = ", ".join(f"#{i} ({distance[i] * 1e3:.2f} mm)" for i in far[:5])
@@ -158,7 +159,7 @@ def snap_to_surface(
             f"{far.size} delineation point(s) lie more than {tolerance * 1e3:g} mm from the "
             f"surface: {listing}"
         )
-    return np.asarray(closest, float), np.asarray(distance, float), np.asarray(face, np.int64)
+    return closest, distance, face
 
 
 def _smooth_normals(index: SurfaceIndex, points: np.ndarray, faces: np.ndarray) -> np.ndarray:

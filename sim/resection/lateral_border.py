@@ -13,6 +13,7 @@ import numpy as np
 import trimesh
 
 from sim.resection.delineation import snap_to_surface
+from sim.spatial import closest_point
 
 _SIDES = {"right": 1.0, "left": -1.0}  # right side: y > 0 (the _R bundles)
 
@@ -51,7 +52,7 @@ def lateral_border_chain(
     centre = _lateral_most(v, s, x_c, band)
     ahead = _lateral_most(v, s, x_c - 0.25 * length, band)
     behind = _lateral_most(v, s, x_c + 0.25 * length, band)
-    _, _, face = trimesh.proximity.closest_point(surface, centre[None])
+    _, _, face = closest_point(surface, centre[None])
     normal = np.asarray(surface.face_normals[face[0]], dtype=float)
     normal = normal + surface.vertex_normals[np.argmin(np.linalg.norm(v - centre, axis=1))]
     normal /= np.linalg.norm(normal)
