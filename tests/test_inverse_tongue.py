@@ -70,6 +70,22 @@ def test_unreachable_target_is_flagged_with_the_closest_configuration(tongue):
     assert result.residual == pytest.approx(0.015, abs=0.5e-3)
 
 
+def test_newton_options_reach_the_forward_solves(tongue):
+    from sim.fem.static import NewtonOptions
+    from sim.inverse import ForwardSolveError
+
+    model, passive = tongue
+    target = forward_tracked(model, {"GGP": 0.25}, start=passive)
+    common = dict(muscles=("GGP",), start=passive, initial={"GGP": 0.25})
+    # one Newton iteration and no load ramp cannot reach a 0.25 excitation from rest
+    with pytest.raises(ForwardSolveError):
+        tongue_inverse(
+            model, target, newton=NewtonOptions(max_iterations=1, min_load_step=1.0), **common
+        )
+    result = tongue_inverse(model, target, newton=NewtonOptions(min_load_step=1 / 32), **common)
+    assert result.reachable and result.excitations["GGP"] == pytest.approx(0.25, abs=0.01)
+
+
 def test_controls_may_not_overlap():
     names = ("GGP_L", "GGP_R", "SL")
     np.testing.assert_array_equal(control_matrix(names, ("GGP", "SL")), [[1, 0], [1, 0], [0, 1]])

@@ -209,13 +209,17 @@ def tongue_inverse(
     start: np.ndarray | None = None,
     initial: Mapping[str, float] | None = None,
     options: InverseOptions | None = None,
+    newton=None,
 ) -> InverseResult:
     """Excitations of ``muscles`` (groups or bundles; default every bundle) that bring the
     tracked ``points`` (default: the model's tongue tip) to ``target`` (P, 3) m.
 
     ``start``: positions to begin the first forward solve from (e.g. the passive
-    equilibrium). ``initial``: starting control values by name (default zero). The result's
-    ``state`` is the final :class:`TrackingState` (``state.x``: the equilibrium).
+    equilibrium). ``initial``: starting control values by name (default zero). ``newton``:
+    :class:`sim.fem.static.NewtonOptions` of the forward solves (default
+    :func:`trial_newton_options`; a muscle that moves the tip tens of millimetres needs a
+    finer load ramp). The result's ``state`` is the final :class:`TrackingState`
+    (``state.x``: the equilibrium).
     """
     tracking = TongueTracking(
         model,
@@ -223,6 +227,7 @@ def tongue_inverse(
         tuple(muscles) if muscles is not None else default_controls(model),
         gravity,
         start,
+        newton,
     )
     a0 = None
     if initial is not None:

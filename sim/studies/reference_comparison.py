@@ -39,6 +39,13 @@ ACTIVATION_LADDER = (0.5, 0.4, 0.3, 0.2, 0.1)
 CORONAL_SLAB = 5e-3
 """Half-width (m) of the slab in which the lateral points are chosen."""
 
+MIN_LOAD_STEP = 1.0 / 32.0
+"""Smallest load step of the inverse's forward solves here: a muscle that moves the tip tens
+of millimetres (SL) needs a fine ramp, which the planner's trial settings
+(:func:`sim.inverse.tongue.trial_newton_options`, steps no smaller than 1/2) give up on and
+would report as "unstable beyond". 1/32 is where the element-size study, too, calls a level
+unstable."""
+
 
 def lateral_nodes(ref: ReferenceModel, group: str, x: np.ndarray) -> tuple[int, int]:
     """The two lateral reference nodes tracked for ``group``: in the coronal slab of
@@ -242,6 +249,7 @@ def compare_group(
     the element stress is calibrated; the bounded least squares moves it as far as needed).
     Raises :class:`ForwardSolveError` if the reference model has no equilibrium at any level
     of ``ladder``."""
+    from sim.fem.static import NewtonOptions
     from sim.inverse.tongue import tongue_inverse
 
     resp = reference_response(
@@ -259,6 +267,7 @@ def compare_group(
             start=voxel_start,
             initial=initial,
             options=options,
+            newton=NewtonOptions(min_load_step=MIN_LOAD_STEP),
         )
 
     try:
