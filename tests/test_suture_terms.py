@@ -212,3 +212,26 @@ def test_face_samples_cover_faces_at_spacing():
     probe = v[0] + r[:, :1] * (v[1] - v[0]) + r[:, 1:] * (v[2] - v[0])
     d = np.linalg.norm(probe[:, None] - pts[None], axis=2).min(axis=1)
     assert d.max() < 1 * MM
+
+
+def test_force_alone_equals_the_force_of_forces():
+    """``force(x)``, which residual evaluations use, is the first item of ``forces(x)``."""
+    from sim.fem.loads import ScaledForce, term_force
+
+    rng = np.random.default_rng(5)
+    nodes, hexes = _grid()
+    x = nodes + rng.standard_normal(nodes.shape) * 0.1 * MM
+    pts = embedded_points(_embedded(rng, hexes, 6), hexes)
+    pull = PointForces(pts, pts.values(nodes) + 1 * MM, 0.2, 1 * MM, len(nodes))
+    a = embedded_points(_embedded(rng, hexes, 4), hexes)
+    b = embedded_points(_embedded(rng, hexes, 4), hexes)
+    knots = Knots(a, b, stiffness=50.0, node_count=len(nodes))
+    contact, y = _facing_plates(gap=-0.2 * MM)
+    y = y + rng.standard_normal(y.shape) * 0.02 * MM
+    for term, at in ((pull, x), (knots, x), (ScaledForce(knots, 0.3), x), (contact, y)):
+        f, _ = term.forces(at)
+        assert np.abs(f).max() > 0
+        np.testing.assert_allclose(term.force(at), f, rtol=1e-12, atol=1e-15 * np.abs(f).max())
+        np.testing.assert_allclose(term_force(term, at), f, rtol=1e-12, atol=1e-15)
+    far, z = _facing_plates(gap=1 * MM)  # no contact: zero force, no tangent needed
+    np.testing.assert_array_equal(far.force(z), np.zeros((50, 3)))

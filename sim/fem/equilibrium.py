@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
 from sim.fem.linear import is_symmetric
-from sim.fem.loads import Loads
+from sim.fem.loads import Loads, term_force
 
 
 def inner(a: np.ndarray, b: np.ndarray) -> float:
@@ -53,11 +53,18 @@ class EquilibriumSystem:
                 K = lam * Kk if K is None else K + lam * Kk
         return f, K
 
+    def external_force(self, x: np.ndarray, lam: float) -> np.ndarray:
+        """λ-scaled external force (N, 3) alone (no tangents built)."""
+        f = lam * self.gravity
+        for term in self.loads.forces:
+            f = f + lam * np.asarray(term_force(term, x), dtype=float).reshape(-1, 3)
+        return f
+
     def residual(self, x: np.ndarray, lam: float = 1.0) -> tuple[np.ndarray, bool, np.ndarray]:
         """(R (N, 3), valid, θ (E,)): valid is False when an element is inverted."""
         f_int, theta, jmin = self.ev.forces(x, self.loads.excitation, lam)
         self.evaluations += 1
-        f_ext, _ = self.external(x, lam)
+        f_ext = self.external_force(x, lam)
         r = np.where(self.free, f_int - f_ext, 0.0)
         return r, bool(np.all(jmin > 0)), theta
 

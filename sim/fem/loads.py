@@ -24,9 +24,20 @@ class ForceTerm(Protocol):
     or None when f does not depend on x. A spring pulling node n to a target with stiffness
     k has f = -k (x_n - target) and dfdx = -k I on node n's DOFs. Entries on fixed nodes are
     ignored.
+
+    A term may also have ``force(x)``, the force alone: residual evaluations (line searches,
+    convergence checks) need no tangent, and building one can cost more than the force
+    (:func:`term_force` uses it when present).
     """
 
     def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.spmatrix | None]: ...
+
+
+def term_force(term: ForceTerm, x: np.ndarray) -> np.ndarray:
+    """The force (N, 3) of ``term`` at ``x``: its ``force(x)`` if it has one, else the first
+    item of ``forces(x)``."""
+    force = getattr(term, "force", None)
+    return force(x) if force is not None else term.forces(x)[0]
 
 
 @dataclass(frozen=True)
@@ -69,6 +80,9 @@ class ScaledForce:
     def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.spmatrix | None]:
         f, K = self.term.forces(x)
         return self.factor * np.asarray(f), None if K is None else self.factor * K
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        return self.factor * np.asarray(term_force(self.term, x))
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from sim.suture.embedded import NodeCombination
+from sim.suture.embedded import NodeCombination, add_rows
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -122,7 +122,8 @@ class WallContact:
     triangles; ``samples``: the contact samples as node combinations, ``sample_face`` (K,)
     their faces and ``sample_side`` (K,) their wall (+1 or -1). ``stiffness`` N/m per
     sample, ``thickness``, ``softness`` and ``reach`` m. ``forces(x)``: nodal positions
-    ``x`` (N, 3) -> ``(f (N, 3), df/dx (3N, 3N) csr)`` (lagged weights and normals).
+    ``x`` (N, 3) -> ``(f (N, 3), df/dx (3N, 3N) csr)`` (lagged weights and normals);
+    ``force(x)``: ``f`` alone, for residual evaluations.
     """
 
     surface: NodeCombination
@@ -183,14 +184,16 @@ class WallContact:
         phi = np.bincount(row, weights=w * signed, minlength=len(samples)) / W
         return samples, phi, np.minimum(1.0, W), (row, b, w / W[row])
 
-    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
-        n3 = 3 * self.node_count
+    def _active(self, x: np.ndarray):
+        """The samples in contact at ``x`` and what their force needs, or None: (P, index in
+        the active samples of each neighbour pair (Q,), neighbour b (Q,), normalised weight
+        (Q,), normals n of every sample (K, 3), mean facing normal (P, 3), sample nodes and
+        weights (P, M), k = stiffness * chi (P,), u = (thickness - phi) / softness (P,))."""
         samples, phi, chi, (row, b, wn) = self.gaps(x)
         u = (self.thickness - phi) / self.softness
         active = u > -8.0
-        force = np.zeros((self.node_count, 3))
         if not active.any():
-            return force, sp.csr_matrix((n3, n3))
+            return None
         n = self._normals(x)
         keep = active[row]
         row, b, wn = row[keep], b[keep], wn[keep]
@@ -198,11 +201,34 @@ class WallContact:
         index[active] = np.arange(active.sum())
         row = index[row]
         samples, chi, u = samples[active], chi[active], u[active]
-        P = len(samples)
         # gradient of phi_a: + mean normal on a's nodes, - w n_b on each b's nodes
-        mean_n = np.zeros((P, 3))
-        np.add.at(mean_n, row, wn[:, None] * n[b])
+        mean_n = add_rows(row, wn[:, None] * n[b], len(samples))
         na, wa = self.samples.nodes[samples], self.samples.weights[samples]  # (P, M)
+        return row, b, wn, n, mean_n, na, wa, self.stiffness * chi, u
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        """The nodal force (N, 3) alone: ``forces(x)[0]`` without building the tangent."""
+        terms = self._active(x)
+        if terms is None:
+            return np.zeros((self.node_count, 3))
+        row, b, wn, n, mean_n, na, wa, k, u = terms
+        kp = k * self.softness * np.logaddexp(0.0, u)  # k times the softplus
+        nb, wb = self.samples.nodes[b], self.samples.weights[b]
+        on_a = wa[:, :, None] * (kp[:, None] * mean_n)[:, None, :]
+        on_b = -(wb * wn[:, None])[:, :, None] * (kp[row][:, None] * n[b])[:, None, :]
+        return add_rows(
+            np.concatenate([na.ravel(), nb.ravel()]),
+            np.concatenate([on_a.reshape(-1, 3), on_b.reshape(-1, 3)]),
+            self.node_count,
+        )
+
+    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+        n3 = 3 * self.node_count
+        terms = self._active(x)
+        if terms is None:
+            return np.zeros((self.node_count, 3)), sp.csr_matrix((n3, n3))
+        row, b, wn, n, mean_n, na, wa, k, u = terms
+        P = len(k)
         nb, wb = self.samples.nodes[b], self.samples.weights[b]  # (Q, M)
         d = np.arange(3)
         r_a = np.broadcast_to(np.arange(P)[:, None, None], na.shape + (3,))
@@ -221,7 +247,6 @@ class WallContact:
             ),
             shape=(P, n3),
         )
-        k = self.stiffness * chi
         push = self.softness * np.logaddexp(0.0, u)  # softplus
         slope = 0.5 * (1.0 + np.tanh(0.5 * u))  # its derivative, the logistic function
         f = G.T @ (k * push)

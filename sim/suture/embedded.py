@@ -55,17 +55,34 @@ def differences(a: NodeCombination, b: NodeCombination) -> NodeCombination:
     )
 
 
+def add_rows(index: np.ndarray, values: np.ndarray, count: int) -> np.ndarray:
+    """(count, 3): the rows of ``values`` (K, 3) summed by ``index`` (K,) (``np.add.at`` by
+    ``np.bincount``, which is many times faster)."""
+    index = np.ravel(index)
+    values = np.reshape(values, (-1, 3))
+    return np.stack(
+        [np.bincount(index, weights=values[:, d], minlength=count) for d in range(3)], axis=1
+    )
+
+
+def scatter_force(combo: NodeCombination, f: np.ndarray, node_count: int) -> np.ndarray:
+    """Nodal force (N, 3) of generalised forces ``f`` (P, 3) acting on ``combo``."""
+    if len(combo) == 0:
+        return np.zeros((node_count, 3))
+    w, n = combo.weights, combo.nodes
+    return add_rows(n, w[:, :, None] * f[:, None, :], node_count)
+
+
 def scatter(
     combo: NodeCombination, f: np.ndarray, j: np.ndarray, node_count: int
 ) -> tuple[np.ndarray, sp.csr_matrix]:
     """Nodal force (N, 3) and its derivative ``dF/dx`` (3N, 3N) csr of generalised forces
     ``f`` (P, 3) with derivative blocks ``j = df/dq`` (P, 3, 3) acting on ``combo``."""
     n3 = 3 * node_count
-    force = np.zeros((node_count, 3))
+    force = scatter_force(combo, f, node_count)
     if len(combo) == 0:
         return force, sp.csr_matrix((n3, n3))
     w, n = combo.weights, combo.nodes
-    np.add.at(force, n.ravel(), (w[:, :, None] * f[:, None, :]).reshape(-1, 3))
     ww = w[:, :, None] * w[:, None, :]  # (P, M, M)
     vals = ww[:, :, :, None, None] * j[:, None, None, :, :]  # (P, M, M, 3, 3)
     d = np.arange(3)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from sim.suture.embedded import NodeCombination, scatter
+from sim.suture.embedded import NodeCombination, scatter, scatter_force
 
 
 def _g_and_dg(d: np.ndarray, magnitude: float, decay: float) -> tuple[np.ndarray, np.ndarray]:
@@ -75,6 +75,11 @@ class PointForces:
         rhat = r / np.where(d > 0, d, 1.0)[:, None]
         k = g[:, None, None] * np.eye(3) + dg[:, None, None] * rhat[:, :, None] * rhat[:, None, :]
         return scatter(self.points, g[:, None] * r, -k, self.node_count)
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        """The nodal force (N, 3) alone."""
+        q, f = self.point_forces(x)
+        return scatter_force(self.points, f, self.node_count)
 
     def distances(self, x: np.ndarray) -> np.ndarray:
         """(P,) distance of each point from its target, m."""

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from sim.suture.embedded import NodeCombination, differences, scatter
+from sim.suture.embedded import NodeCombination, differences, scatter, scatter_force
 
 
 def closest_pairs(points_a: np.ndarray, points_b: np.ndarray) -> np.ndarray:
@@ -53,3 +53,8 @@ class Knots:
         q = combo.values(x)
         j = np.broadcast_to(-self.stiffness * np.eye(3), (len(combo), 3, 3))
         return scatter(combo, -self.stiffness * q, j, self.node_count)
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        """The nodal force (N, 3) alone."""
+        combo = differences(self.a, self.b)
+        return scatter_force(combo, -self.stiffness * combo.values(x), self.node_count)
