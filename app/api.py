@@ -469,8 +469,9 @@ class ApiHandler(BaseHTTPRequestHandler):
         return self.server.manager.get(session_id, token.strip())
 
     def _read_body(self, wanted: bool):
-        """The parsed JSON body (None when empty) for routes that take one; a body sent to
-        another route is discarded."""
+        """The parsed JSON body (None when empty) for routes that take one. A route that
+        takes none accepts an empty body, ``{}`` or ``null``, and refuses anything else (400)
+        before it acts."""
         if "chunked" in self.headers.get("Transfer-Encoding", "").lower():
             self.close_connection = True
             raise ApiError(
@@ -491,7 +492,13 @@ class ApiHandler(BaseHTTPRequestHandler):
             )
         data = self.rfile.read(length) if length else b""
         self._body_read = True
-        if not wanted or not data:
+        if not wanted:
+            if data.strip() not in (b"", b"{}", b"null"):
+                raise ApiError(
+                    400, "bad_request", "this route takes no request body; send none (or {})"
+                )
+            return None
+        if not data:
             return None
         ctype = self.headers.get("Content-Type", "application/json").split(";")[0].strip()
         if ctype.lower() != "application/json":

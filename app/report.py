@@ -1,7 +1,8 @@
 """The patient report: a self-contained HTML page (images inlined as base64 PNG), plus CSV.
 
 Input is the ``results`` dictionary that ``glossplan evaluate`` writes to results.json
-(millimetres, labelled), so the report can be rebuilt from a saved results.json alone.
+(millimetres, labelled), so the report can be rebuilt from a saved results.json alone. The
+stylesheet is ``static/report.css`` in the project's top-level ``static/`` folder, inlined.
 """
 
 from __future__ import annotations
@@ -11,8 +12,27 @@ import csv
 import html
 import io
 from collections.abc import Mapping
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
+
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+"""The project's UI and report assets (installed with ``pip install -e .``, as the README and
+the Dockerfile do)."""
+
+
+@lru_cache(maxsize=1)
+def report_css() -> str:
+    """The report's stylesheet, ``static/report.css``."""
+    path = STATIC_DIR / "report.css"
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise FileNotFoundError(
+            f"the report stylesheet {path} is missing: install glossplan from its source "
+            "folder (pip install -e .), which holds static/"
+        ) from exc
 
 
 def _figure(**kwargs):
@@ -142,13 +162,7 @@ def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
 <html lang="en"><head><meta charset="utf-8">
 <title>glossplan report: {html.escape(str(results.get("case", "")))}</title>
 <style>
-body {{ font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }}
-table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
-th, td {{ border: 1px solid #bbb; padding: 3px 8px; text-align: right; }}
-th:first-child, td:first-child {{ text-align: left; }}
-figure {{ margin: 1em 0; }} img {{ max-width: 100%; }}
-.note {{ color: #555; font-size: 0.9em; }}
-</style></head><body>
+{report_css()}</style></head><body>
 <h1>Predicted tongue mobility after partial glossectomy</h1>
 <p class="note">Case <b>{html.escape(str(results.get("case", "")))}</b>, glossplan
 {html.escape(str(results.get("software_version", "")))}, element volume

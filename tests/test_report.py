@@ -6,7 +6,7 @@ import io
 import numpy as np
 import trimesh
 
-from app.report import render_html, results_csv, shapes_png, travel_chart_png
+from app.report import render_html, report_css, results_csv, shapes_png, travel_chart_png
 
 
 def _results():
@@ -48,6 +48,7 @@ def test_html_is_self_contained():
     }
     page = render_html(_results(), images)
     assert page.count("data:image/png;base64,") == 2
+    assert report_css().strip() in page and "<link" not in page  # static/report.css, inlined
     assert "http://" not in page and "https://" not in page and "<script" not in page
     for word in ("forward", "left", "14mm_x24", "0.1.0", "removed_volume_cm3"):
         assert word in page
