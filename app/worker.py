@@ -143,7 +143,9 @@ class SessionWorker:
 
     ``persist(job)`` saves a job's status change (not called for ``done``: the task's commit
     does that atomically with its result); ``finished(job)`` is called once a job reached its
-    final status, before its waiters wake; ``emit(event)`` publishes an event dict; ``slots``
+    final status, before its waiters wake; ``emit(event)`` publishes an event dict (a job's
+    final event, and what subscribers emit in answer to it, also come before its waiters wake,
+    so a caller that waited sees every event of the job before its own next ones); ``slots``
     bounds concurrent computations across sessions.
     """
 
@@ -270,8 +272,8 @@ class SessionWorker:
             return
         job.message = "done"
         self._on_finished(job)
-        job._finished.set()
         self._emit({"type": "job", "job": job.to_dict()})
+        job._finished.set()
 
     def _finish(
         self,
@@ -291,8 +293,8 @@ class SessionWorker:
             job.updated = time.time()
         self._persist(job)
         self._on_finished(job)
-        job._finished.set()
         self._emit({"type": "job", "job": job.to_dict()})
+        job._finished.set()
 
 
 def error_code_of(exc: BaseException) -> tuple[str, str | None]:
