@@ -143,12 +143,17 @@ class Page:
         return self.evaluate(js)
 
     def upload(self, path: str) -> None:
-        """Choose ``path`` in the page's (hidden) file input, as the file dialog would."""
-        node = self.call(
-            "Runtime.evaluate", expression="document.querySelector('input[type=file]')"
-        )["result"]
-        if "objectId" not in node:
-            pytest.fail("the page has no file input (the 'Load plan' button)")
+        """Choose ``path`` in the page's (hidden) file input, as the file dialog would. The
+        server may have drawn a tab's model before the browser has rendered its controls,
+        so wait for the input (the 'Load plan' button) to appear first."""
+
+        def file_input():
+            node = self.call(
+                "Runtime.evaluate", expression="document.querySelector('input[type=file]')"
+            )["result"]
+            return node if "objectId" in node else None
+
+        node = wait_for(file_input, "the page's file input (the 'Load plan' button)")
         self.call("DOM.setFileInputFiles", files=[path], objectId=node["objectId"])
 
     def text_contains(self, text: str) -> bool:
