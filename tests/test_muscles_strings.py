@@ -91,6 +91,8 @@ def test_string_force_derivative_matches_finite_differences(kind):
     tol = 1e-6 * np.abs(fp - fm).max()
     np.testing.assert_allclose(dfdx @ dx.ravel(), (fp - fm).ravel() / 2, atol=tol)
     np.testing.assert_allclose((dfdx - dfdx.T).toarray(), 0.0, atol=1e-9)  # conservative
+    # the force alone, as residual evaluations take it, is the same force
+    np.testing.assert_allclose(forces.force(x), f, rtol=1e-12, atol=1e-15 * np.abs(f).max())
 
 
 def test_voxel_styloglossus_points_follow_the_voxel_mesh():

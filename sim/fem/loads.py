@@ -33,6 +33,16 @@ class ForceTerm(Protocol):
     def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.spmatrix | None]: ...
 
 
+def add_rows(index: np.ndarray, values: np.ndarray, count: int) -> np.ndarray:
+    """(count, 3): the rows of ``values`` (K, 3) summed by ``index`` (K,): nodal sums of
+    force terms (``np.add.at`` by ``np.bincount``, which is many times faster)."""
+    index = np.ravel(index)
+    values = np.reshape(values, (-1, 3))
+    return np.stack(
+        [np.bincount(index, weights=values[:, d], minlength=count) for d in range(3)], axis=1
+    )
+
+
 def term_force(term: ForceTerm, x: np.ndarray) -> np.ndarray:
     """The force (N, 3) of ``term`` at ``x``: its ``force(x)`` if it has one, else the first
     item of ``forces(x)``."""

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from sim.fem.loads import add_rows
 from sim.reference import MuscleBundle, ReferenceModel, hex_volumes
 
 
@@ -223,31 +224,39 @@ class StringForces:
     bound: BoundStrings
     tension: np.ndarray
 
-    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
-        """Nodal forces (N, 3), N, and their derivative df/dx = -K (module docstring)."""
+    def _segments(self, x: np.ndarray):
+        """At ``x``, for the segments under tension: (tension (s,), length (s,), unit direction
+        a -> b (s, 3), both ends' nodes (s, 2K) and signed weights [w_a, -w_b] (s, 2K))."""
         bs = self.bound
-        N = bs.node_count
         on = self.tension != 0
         seg = bs.strings.segments[on]
-        T = self.tension[on]
-        f = np.zeros((N, 3))
-        if seg.size == 0:
-            return f, sp.csr_matrix((3 * N, 3 * N))
         p = bs.positions(x)
         d = p[seg[:, 1]] - p[seg[:, 0]]
         L = np.linalg.norm(d, axis=1)
         if np.any(L <= 0):
             raise ValueError("a string-muscle segment has zero length")
-        e = d / L[:, None]
-        fa = T[:, None] * e  # force on end a (towards b); end b gets -fa
-        # nodal forces: point force times each node weight
-        for end, sign in ((0, 1.0), (1, -1.0)):
-            pt = seg[:, end]
-            np.add.at(f, bs.nodes[pt], sign * bs.weights[pt][:, :, None] * fa[:, None, :])
+        ends = np.concatenate([bs.nodes[seg[:, 0]], bs.nodes[seg[:, 1]]], axis=1)
+        w = np.concatenate([bs.weights[seg[:, 0]], -bs.weights[seg[:, 1]]], axis=1)
+        return self.tension[on], L, d / L[:, None], ends, w
+
+    def _nodal(self, T, e, ends, w) -> np.ndarray:
+        # the force T e on end a, -T e on end b, times each node's weight
+        return add_rows(ends, w[:, :, None] * (T[:, None] * e)[:, None, :], self.bound.node_count)
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        """Nodal forces (N, 3), N, alone (for residual evaluations)."""
+        T, _, e, ends, w = self._segments(x)
+        return self._nodal(T, e, ends, w)
+
+    def forces(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+        """Nodal forces (N, 3), N, and their derivative df/dx = -K (module docstring)."""
+        N = self.bound.node_count
+        T, L, e, ends, w = self._segments(x)
+        if T.size == 0:
+            return np.zeros((N, 3)), sp.csr_matrix((3 * N, 3 * N))
+        f = self._nodal(T, e, ends, w)
         # stiffness K = -df/dx: S = T/L (I - e e^T) between points [[S, -S], [-S, S]]
         S = (T / L)[:, None, None] * (np.eye(3)[None] - e[:, :, None] * e[:, None, :])
-        ends = np.concatenate([bs.nodes[seg[:, 0]], bs.nodes[seg[:, 1]]], axis=1)  # (s, 2K)
-        w = np.concatenate([bs.weights[seg[:, 0]], -bs.weights[seg[:, 1]]], axis=1)  # signed
         ww = w[:, :, None] * w[:, None, :]  # (s, 2K, 2K)
         blocks = ww[:, :, :, None, None] * S[:, None, None, :, :]  # (s, 2K, 2K, 3, 3)
         rows = 3 * ends[:, :, None, None, None] + np.arange(3)[None, None, None, :, None]

@@ -33,7 +33,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from sim.suture.embedded import NodeCombination, add_rows
+from sim.fem.loads import add_rows
+from sim.suture.embedded import NodeCombination
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

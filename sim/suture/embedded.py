@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from sim.fem.loads import add_rows
 from sim.hexmesh import EmbeddedPoints
 
 
@@ -52,16 +53,6 @@ def differences(a: NodeCombination, b: NodeCombination) -> NodeCombination:
     return NodeCombination(
         np.concatenate([a.nodes, b.nodes], axis=1),
         np.concatenate([a.weights, -b.weights], axis=1),
-    )
-
-
-def add_rows(index: np.ndarray, values: np.ndarray, count: int) -> np.ndarray:
-    """(count, 3): the rows of ``values`` (K, 3) summed by ``index`` (K,) (``np.add.at`` by
-    ``np.bincount``, which is many times faster)."""
-    index = np.ravel(index)
-    values = np.reshape(values, (-1, 3))
-    return np.stack(
-        [np.bincount(index, weights=values[:, d], minlength=count) for d in range(3)], axis=1
     )
 
 
