@@ -85,3 +85,57 @@ def test_definite_factorisation_is_a_test_of_definiteness():
         f.factorize(indefinite)  # without the test: Bunch-Kaufman LDLᵀ
         np.testing.assert_allclose(indefinite @ f.solve(b), b, atol=1e-8)
     assert f.failures >= 1
+
+
+def test_a_new_factor_of_a_known_pattern_reuses_the_parked_analysis():
+    A = _laplacian(7, 0.05)
+    b = np.ones(A.shape[0])
+    with SparseFactor(symmetric=True) as first:
+        first.factorize(A, definite=True)
+        x1 = first.solve(b)
+    with SparseFactor(symmetric=True) as second:  # same pattern, other values
+        second.factorize(3.0 * A, definite=True)
+        x3 = second.solve(b)
+        assert second.analyses == 0 and second.factorizations == 1
+        second.factorize(_laplacian(5, 0.05), definite=True)  # a new pattern is analysed
+        assert second.analyses == 1
+    np.testing.assert_allclose(A @ x1, b, atol=1e-9)
+    np.testing.assert_allclose(3.0 * A @ x3, b, atol=1e-9)
+
+
+_REFACTOR_SCRIPT = """
+import numpy as np, scipy.sparse as sp
+from sim.fem.linear import SparseFactor
+n = 12
+d = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n)); eye = sp.eye(n)
+L = (sp.kron(sp.kron(d, eye), eye) + sp.kron(sp.kron(eye, d), eye)
+     + sp.kron(sp.kron(eye, eye), d) + 1e-2 * sp.eye(n**3)).tocsr()
+b = np.ones(n**3)
+f = SparseFactor(symmetric=True)
+for k in (1.0, 2.0, 3.0):
+    f.factorize(k * L)
+    x = f.solve(b)
+    print(float(np.abs(k * L @ x - b).max()))
+"""
+
+
+def test_refactorising_after_solves_on_several_threads_is_safe():
+    """Pardiso plans its threads in the analysis; a solve on fewer threads than that
+    corrupted the factor, and the next factorisation segfaulted (MKL 2026.2). Every phase
+    now runs on the analysis's threads; a child process, so a crash fails the test."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GLOSSPLAN_SOLVER_THREADS="2")
+    run = subprocess.run(
+        [sys.executable, "-c", _REFACTOR_SCRIPT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    residuals = [float(v) for v in run.stdout.split()]
+    assert len(residuals) == 3
+    np.testing.assert_array_less(residuals, 1e-8)

@@ -19,8 +19,12 @@ The Newton matrix M (1/dt² + α/dt) + (1 + β/dt) K(x0) of some step's start x0
 factorised and reused across iterations and steps (a chord method) for as long as the
 iterations converge quickly; a stalled iteration refactorises it at the current step's
 start (and, if that is not enough, uses the exact Jacobian at the current iterate), at least
-every ``refresh_steps`` steps. The Newton matrix only steers the iterations: the physics is the
-same whichever matrix is used.
+every ``refresh_steps`` steps. Between factorisations the steps are quasi-Newton: L-BFGS
+corrections of the held matrix from the accepted steps' secant pairs (:mod:`sim.fem.secant`;
+G is the gradient of an incremental potential, so its Jacobian is symmetric). Each step's
+iterations start from the constant-velocity predictor x0 + dt v0 when its residual is below
+that of x0 itself. The Newton matrix only steers the iterations: the physics is the same
+whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
 ``threading.Event`` passed as ``stop``.
@@ -40,6 +44,7 @@ from sim.fem.equilibrium import EquilibriumSystem, force_norm
 from sim.fem.linear import SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
+from sim.fem.secant import SecantMemory
 from sim.fem.static import line_search
 
 
@@ -63,12 +68,15 @@ class DynamicState:
 
 @dataclass(frozen=True)
 class DynamicsOptions:
-    """``dt`` s; per-step tolerance ‖G‖ <= max(rtol ‖G(predictor)‖, ftol ‖f_gravity‖) + atol
-    (each step removes all but ``rtol`` of its initial force imbalance; the imbalance left is
+    """``dt`` s; per-step tolerance ‖G‖ <= max(rtol ‖G(x0)‖, ftol ‖f_gravity‖) + atol, G(x0)
+    the residual of no motion (each step removes all but ``rtol`` of its force imbalance at
+    rest; the imbalance left is
     carried into the next step's equations, so errors do not accumulate);
     ``max_iterations`` per step; ``reuse_ratio``: keep the factorisation while each
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
-    least this often (None: only when needed)."""
+    least this often (None: only when needed); ``secant_pairs``: L-BFGS pairs kept between
+    factorisations (0: plain chord steps); ``predictor``: start each step from x0 + dt v0
+    when that is better than x0."""
 
     dt: float = 0.01
     rtol: float = 1e-3
@@ -78,6 +86,8 @@ class DynamicsOptions:
     reuse_ratio: float = 0.5
     refresh_steps: int | None = 25
     line_search_steps: int = 6
+    secant_pairs: int = 8
+    predictor: bool = True
 
     def __post_init__(self) -> None:
         if not self.dt > 0 or not np.isfinite(self.dt):
@@ -127,6 +137,7 @@ def simulate(
     mass_diag = sp.diags(np.repeat(model.node_mass, 3) * (1.0 / dt**2 + alpha / dt))
     f_ref = force_norm(np.where(free, model.gravity_forces(), 0.0))
     factor = SparseFactor(symmetric=True)
+    memory = SecantMemory(opts.secant_pairs)
     edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
     t = float(t0)
@@ -145,6 +156,7 @@ def simulate(
                 # first at the step start: M(..) + (1 + β/dt) K(x0), whose only mismatch
                 # with the Jacobian M(..) + K(y) + (β/dt) K(x0) is K(y) - K(x0); if that is
                 # not enough, the exact Jacobian at y
+                memory.reset()
                 if not start_tangent:
                     start_tangent.append(system.tangent(x_start, 1.0))
                     K0, sym = start_tangent[0]
@@ -157,7 +169,7 @@ def simulate(
             if age is None or (opts.refresh_steps and age >= opts.refresh_steps):
                 refresh(x)
                 age = 0
-            r_start = system.residual(x_start, 1.0)[0] if beta else None
+            r_start = system.residual(x_start, 1.0)[0]
 
             def residual(
                 y, system=system, x_start=x_start, v_start=v_start, r_start=r_start, t1=t1
@@ -176,10 +188,18 @@ def simulate(
                     g = g + (beta / h) * (r_h - r_start)
                 return np.where(free, g, 0.0), valid
 
-            y = x.copy()
-            r, _ = residual(y)
+            # G at x1 = x0 (no motion) needs no force evaluation beyond R(x0): it sets the
+            # step's force scale; the iterations start from the constant-velocity
+            # predictor x0 + dt v0 when that is better
+            y, r = x_start, np.where(free, r_start - mass * v_start / dt, 0.0)
             rn = force_norm(r)
             tol = max(opts.rtol * rn, opts.ftol * f_ref) + opts.atol
+            if opts.predictor and rn > tol and np.any(v_start):
+                y_p = x_start + dt * v_start
+                r_p, valid_p = residual(y_p)
+                rn_p = force_norm(r_p)
+                if valid_p and rn_p < rn:
+                    y, r, rn = y_p, r_p, rn_p
             fresh, its = False, 0
             while rn > tol:
                 if its >= opts.max_iterations:
@@ -194,9 +214,11 @@ def simulate(
                     except SingularMatrixError as exc:
                         raise DynamicSolveError(f"step to t={t1:.4g} s: {exc}") from exc
                     age, fresh = 0, True
-                    r, _ = residual(y)
-                    rn = force_norm(r)
-                dx = -factor.solve(r.reshape(-1), rtol=1e-4).reshape(-1, 3)  # chord: inexact anyway
+                if factor.symmetric:  # quasi-Newton on the held matrix (inexact anyway)
+                    dx = -memory.apply(r.reshape(-1), lambda q: factor.solve(q, rtol=1e-4))
+                else:
+                    dx = -factor.solve(r.reshape(-1), rtol=1e-4)
+                dx = dx.reshape(-1, 3)
                 step = line_search(residual, y, dx, r, force_norm, opts.line_search_steps)
                 if step is None:
                     if fresh:
@@ -206,7 +228,9 @@ def simulate(
                         )
                     factor.reusable = False
                     continue
-                a, r, rn_new = step
+                a, r_new, rn_new = step
+                memory.add(a * dx, r_new - r)
+                r = r_new
                 factor.reusable = rn_new <= opts.reuse_ratio * rn
                 fresh = False
                 y, rn = y + a * dx, rn_new

@@ -11,9 +11,14 @@ against the float64 matrix to a relative residual of 1e-10 (2-3 refinement steps
 ~0.04 s each); a double-precision factorisation is the fallback. The analysis depends only
 on the sparsity pattern, so a :class:`SparseFactor` keeps it and re-runs only the numeric
 factorisation while the pattern stays the same (every Newton iteration and time step of one
-mesh). Triangular solves run on one MKL thread (threads only added waiting on the shared
-cores: 3x slower end to end on the 141 mm^3 dynamics); factorisations use
-``$GLOSSPLAN_SOLVER_THREADS`` threads (default: MKL's choice).
+mesh). All phases of one handle (analysis, factorisation, solves) run on the same number
+of MKL threads, ``$GLOSSPLAN_SOLVER_THREADS`` (default: the cores this process may use),
+fixed when the handle analyses its pattern, with MKL's dynamic thread adjustment off.
+Pardiso plans its parallel factorisation in the analysis: analysed on one thread it
+factorises on one (until December 2026 the analysis and the solves ran on one thread, so
+every factorisation was sequential: 0.52 s on two cores at 16 mm^3, against 0.33 s now), and a
+solve on fewer threads than the analysis corrupts the factor's memory (the next
+factorisation segfaults in MKL 2026.2).
 
 Each :class:`SparseFactor` owns its own Pardiso handles (never pypardiso's module-level
 shared solver), and MKL's thread count is set per calling thread, so solves in different
@@ -26,7 +31,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import hashlib
 import os
+import threading
+from collections import OrderedDict
 from functools import lru_cache
 
 import numpy as np
@@ -44,10 +52,20 @@ def _library_handle() -> pypardiso.PyPardisoSolver:
     return pypardiso.PyPardisoSolver()
 
 
+@lru_cache(maxsize=1)
+def _static_threads() -> None:
+    """Turn MKL's dynamic adjustment of thread counts off (once): a solve must run on the
+    threads its analysis planned for."""
+    lib = _library_handle().libmkl
+    lib.MKL_Set_Dynamic.argtypes = [ctypes.c_int]
+    lib.MKL_Set_Dynamic(0)
+
+
 @contextlib.contextmanager
 def _mkl_threads(count: int):
-    """MKL's OpenMP thread count for calls from the current thread only (0: MKL's global
-    setting), restored afterwards."""
+    """MKL's OpenMP thread count for calls from the current thread only, restored
+    afterwards."""
+    _static_threads()
     lib = _library_handle().libmkl
     setter = lib.MKL_Set_Num_Threads_Local
     setter.restype = ctypes.c_int
@@ -59,10 +77,13 @@ def _mkl_threads(count: int):
         setter(previous)
 
 
-def factor_threads() -> int:
-    """Threads for numeric factorisation: ``$GLOSSPLAN_SOLVER_THREADS`` (0 or unset: MKL's
-    default)."""
-    return int(os.environ.get("GLOSSPLAN_SOLVER_THREADS", "0"))
+def solver_threads() -> int:
+    """MKL threads of a Pardiso handle: ``$GLOSSPLAN_SOLVER_THREADS`` (0 or unset: the cores
+    this process may run on)."""
+    count = int(os.environ.get("GLOSSPLAN_SOLVER_THREADS", "0") or 0)
+    if count > 0:
+        return count
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def _new_solver(mtype: int) -> pypardiso.PyPardisoSolver:
@@ -95,8 +116,67 @@ def _single_precision_iparm(mtype: int) -> np.ndarray:
     return iparm
 
 
+def _pattern_key(mtype: int, single: bool, A: sp.csr_matrix) -> tuple:
+    digest = hashlib.blake2b(A.indptr.tobytes(), digest_size=16)
+    digest.update(A.indices.tobytes())
+    return (mtype, single, A.shape[0], A.nnz, digest.digest())
+
+
+class _AnalysisPool:
+    """Idle Pardiso handles that keep their symbolic analysis (their factors freed), by
+    matrix type, precision and sparsity pattern, so that a new factorisation of a known
+    pattern (the next static solve or time stream on the same mesh) skips the analysis:
+    0.4-0.9 s at 16 mm^3, against 0.35 s for the numeric factorisation. At most ``limit``
+    handles are kept (an analysis takes a few MB); the least recently parked goes first."""
+
+    def __init__(self, limit: int = 8) -> None:
+        self.limit = limit
+        self._idle: OrderedDict[tuple, list] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def take(self, key: tuple):
+        """An idle (solver, threads) analysed for ``key``, or None."""
+        with self._lock:
+            entries = self._idle.get(key)
+            if not entries:
+                return None
+            entry = entries.pop()
+            if not entries:
+                del self._idle[key]
+            return entry
+
+    def park(self, key: tuple, solver, threads: int) -> None:
+        """Keep an analysed solver whose factor memory has been freed."""
+        evicted = []
+        with self._lock:
+            self._idle.setdefault(key, []).append((solver, threads))
+            self._idle.move_to_end(key)
+            while sum(len(v) for v in self._idle.values()) > self.limit:
+                old_key, entries = next(iter(self._idle.items()))
+                evicted.append(entries.pop(0))
+                if not entries:
+                    del self._idle[old_key]
+        for solver, count in evicted:
+            with _mkl_threads(count):
+                solver.free_memory(everything=True)
+
+    def clear(self) -> None:
+        """Free every idle handle."""
+        with self._lock:
+            entries = [e for v in self._idle.values() for e in v]
+            self._idle.clear()
+        for solver, count in entries:
+            with _mkl_threads(count):
+                solver.free_memory(everything=True)
+
+
+_analyses = _AnalysisPool()
+
+
 class _Handle:
     """One Pardiso handle: one matrix type and precision, with the pattern it last analysed.
+    A new pattern's analysis comes from :data:`_analyses` when one is parked there, and a
+    released handle parks its analysis there.
 
     Single precision bypasses pypardiso's input check (which allows float64 only) and does
     the same checks itself: square CSR with sorted indices and no empty rows.
@@ -105,19 +185,33 @@ class _Handle:
     def __init__(self, mtype: int, single: bool) -> None:
         self.mtype = mtype
         self.single = single
-        self.solver = _new_solver(mtype)
-        if single:
-            self.solver.iparm = _single_precision_iparm(mtype)
+        self.solver = self._fresh_solver()
         self.pattern: tuple[np.ndarray, np.ndarray] | None = None
+        self.key: tuple | None = None
         self.matrix: sp.csr_matrix | None = None
+        self.threads = 1  # set by each analysis; every later phase runs on as many
+
+    def _fresh_solver(self):
+        solver = _new_solver(self.mtype)
+        if self.single:
+            solver.iparm = _single_precision_iparm(self.mtype)
+        return solver
 
     def factorize(self, A: sp.csr_matrix) -> bool:
         """Numeric factorisation of A (float64, sorted CSR), analysing first if the pattern is
         new; True if it did a symbolic analysis."""
-        s = self.solver
         same = self.pattern is not None and (
             np.array_equal(self.pattern[0], A.indptr) and np.array_equal(self.pattern[1], A.indices)
         )
+        analysed = False
+        if not same:
+            self.release()
+            self.key = _pattern_key(self.mtype, self.single, A)
+            parked = _analyses.take(self.key)
+            if parked is not None:
+                self.solver, self.threads = parked
+                self.pattern = (A.indptr.copy(), A.indices.copy())
+        s = self.solver
         if self.single:
             if not np.diff(A.indptr).all():
                 raise ValueError("matrix has empty rows (singular)")
@@ -128,30 +222,37 @@ class _Handle:
             s._check_A(A)
             rhs = np.zeros((A.shape[0], 1))
         self.matrix = None
-        if not same:
-            self.pattern = None
-            with _mkl_threads(1):
+        if self.pattern is None:
+            self.threads = solver_threads()
+            with _mkl_threads(self.threads):
                 s.set_phase(11)
                 s._call_pardiso(A, rhs)
             self.pattern = (A.indptr.copy(), A.indices.copy())
-        with _mkl_threads(factor_threads()):
+            analysed = True
+        with _mkl_threads(self.threads):
             s.set_phase(22)
             s._call_pardiso(A, rhs)
         self.matrix = A
-        return not same
+        return analysed
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Solve with the factor for b (n, k) float64; the result is float64."""
         s = self.solver
         rhs = np.asfortranarray(b, dtype=np.float32 if self.single else np.float64)
-        with _mkl_threads(1):  # triangular solves are memory-bound: threads only add waiting
+        with _mkl_threads(self.threads):  # as analysed (fewer corrupt the factor)
             s.set_phase(33)
             return s._call_pardiso(self.matrix, rhs).astype(np.float64)
 
     def release(self) -> None:
-        if self.pattern is not None:
-            self.solver.free_memory(everything=True)
+        """Free the factor and park the analysis in :data:`_analyses` (the handle gets a
+        new, empty Pardiso solver)."""
+        if self.pattern is not None and self.key is not None:
+            with _mkl_threads(self.threads):
+                self.solver.free_memory(everything=False)  # phase 0: the factor only
+            _analyses.park(self.key, self.solver, self.threads)
+            self.solver = self._fresh_solver()
         self.pattern = None
+        self.key = None
         self.matrix = None
 
 

@@ -25,6 +25,7 @@ from sim.fem.equilibrium import EquilibriumSystem, force_norm, inner
 from sim.fem.linear import NotPositiveDefiniteError, SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
+from sim.fem.secant import SecantMemory
 
 
 class StaticSolveError(RuntimeError):
@@ -126,7 +127,8 @@ class NewtonOptions:
     step; ``min_load_step``: smallest load increment before giving up; ``line_search_steps``:
     most residual evaluations per line search; ``reuse_ratio``: the tangent factorisation is
     kept for the next iteration when the last full step reduced ‖R‖ by at least this factor
-    (a fresh tangent is taken as soon as a reused one makes poor progress).
+    (a fresh tangent is taken as soon as a reused one makes poor progress);
+    ``secant_pairs``: L-BFGS pairs that correct a reused factorisation (0: chord steps).
     """
 
     rtol: float = 1e-6
@@ -135,6 +137,7 @@ class NewtonOptions:
     min_load_step: float = 1.0 / 256.0
     line_search_steps: int = 8
     reuse_ratio: float = 0.6
+    secant_pairs: int = 8
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -260,8 +263,10 @@ def newton(system, x, lam, tol, factor, opts, norms):
     iterations). ``norms`` receives ‖R‖ per iteration. ``factor`` (a :class:`SparseFactor`)
     holds the factorisation of some earlier Newton matrix, if any. The Newton matrix is the
     tangent, shifted while it is indefinite (:class:`NewtonShift`). An iteration reuses the held
-    factorisation as is (a chord step) while the last full step with it reduced ‖R‖ by
-    ``reuse_ratio`` (``factor.reusable``), else factorises the Newton matrix at x.
+    factorisation while the last full step with it reduced ‖R‖ by ``reuse_ratio``
+    (``factor.reusable``), else factorises the Newton matrix at x. A reused (symmetric)
+    factorisation is corrected by L-BFGS from the secant pairs of the steps taken since it
+    was made (:mod:`sim.fem.secant`): quasi-Newton instead of chord steps.
 
     (GMRES on the new Newton matrix preconditioned by the held factorisation was tried and
     measured at 16 mm^3: it needs about 12 iterations to 1e-3, which cost as much as a
@@ -277,16 +282,20 @@ def newton(system, x, lam, tol, factor, opts, norms):
     rn = system.norm(r)
     norms.append(rn)
     shift = NewtonShift.for_mesh(system.model.mesh)
+    memory = SecantMemory(opts.secant_pairs)
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
         fresh = not factor.reusable
         if fresh:
+            memory.reset()
             K, sym = system.tangent(x, lam)
             try:
                 dx = shift.direction(factor, K, sym, -r.reshape(-1))
             except SingularMatrixError:
                 return x, False, it
+        elif factor.symmetric:
+            dx = memory.apply(-r.reshape(-1), lambda q: factor.solve(q, rtol=1e-8))
         else:
             dx = factor.solve(-r.reshape(-1), rtol=1e-8)
         dx = dx.reshape(-1, 3)
@@ -305,6 +314,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
         if alpha == 1.0 and shift.tau > 0.0:
             shift.relax()
             factor.reusable = False  # the next Newton matrix has a smaller shift
+        memory.add(alpha * dx, r_new - r)
         x, r, rn = x + alpha * dx, r_new, rn_new
         norms.append(rn)
     return x, rn <= tol, opts.max_iterations
