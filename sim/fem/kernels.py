@@ -31,6 +31,7 @@ _ready: set[str] = set()
 wp.set_module_options({"max_unroll": 1, "enable_backward": False})
 mat83d = wp.types.matrix(shape=(8, 3), dtype=f64)
 mat2424d = wp.types.matrix(shape=(24, 24), dtype=f64)
+mat99d = wp.types.matrix(shape=(9, 9), dtype=f64)
 
 
 def default_device() -> str:
@@ -274,6 +275,48 @@ def fibre_stress_derivative(st: FibrePoint, j: int, gb: wp.vec3d):
     return (st.df * hl) * st.dlb + st.f * ddlb
 
 
+@wp.func
+def mr_stress_tangent(st: MRPoint, m: MaterialParams):
+    """The material tangent of :func:`mr_stress` as a 9x9 matrix: row 3 j + l holds
+    dP[e_j ⊗ e_l] (3x3, flattened row-major). dP[e_j ⊗ g] = Σ_l g_l dP[e_j ⊗ e_l] is linear
+    in g, so nine directional derivatives per point serve all 24 of an element's."""
+    eye = wp.identity(n=3, dtype=f64)
+    A = mat99d()
+    for j in range(3):
+        for l in range(3):
+            dP = mr_stress_derivative(st, j, eye[l], m)
+            for i in range(3):
+                for k in range(3):
+                    A[3 * j + l, 3 * i + k] = dP[i, k]
+    return A
+
+
+@wp.func
+def fibre_stress_tangent(st: FibrePoint):
+    """:func:`fibre_stress_derivative` for the nine unit directions, as in
+    :func:`mr_stress_tangent`."""
+    eye = wp.identity(n=3, dtype=f64)
+    A = mat99d()
+    for j in range(3):
+        for l in range(3):
+            dP = fibre_stress_derivative(st, j, eye[l])
+            for i in range(3):
+                for k in range(3):
+                    A[3 * j + l, 3 * i + k] = dP[i, k]
+    return A
+
+
+@wp.func
+def tangent_direction(A: mat99d, j: int, g: wp.vec3d):
+    """dP[e_j ⊗ g] from the 9x9 tangent A of :func:`mr_stress_tangent`."""
+    dP = wp.mat33d()
+    for i in range(3):
+        for k in range(3):
+            c = 3 * i + k
+            dP[i, k] = g[0] * A[3 * j, c] + g[1] * A[3 * j + 1, c] + g[2] * A[3 * j + 2, c]
+    return dP
+
+
 @wp.struct
 class HexArrays:
     """Mesh data on a device: hexes (E, 8), reference shape gradients ∇N (E, 8q, 8n),
@@ -383,6 +426,7 @@ def tangent_kernel(
         F = gauss_F(x, h, e, q)
         w = h.wdv[e, q]
         st = mr_point(F, m)
+        A = mr_stress_tangent(st, m)
         wJ = w * wp.determinant(F)
         sg = mat83d()
         for a in range(8):
@@ -391,7 +435,7 @@ def tangent_kernel(
         for b in range(8):
             gb = h.grads[e, q, b]
             for j in range(3):
-                dP = (s * w) * mr_stress_derivative(st, j, gb, m)
+                dP = (s * w) * tangent_direction(A, j, gb)
                 for a in range(b + 1):  # blocks a <= b; the tangent is symmetric
                     col = dP * h.grads[e, q, a]
                     for i in range(3):
@@ -402,11 +446,12 @@ def tangent_kernel(
         uk = d.u_scale * d.excitation[k]
         for q in range(8):
             fp = fibre_point(gauss_F(x, h, e, q), d.direction[k], uk, d.sigma_max[k], m)
+            Af = fibre_stress_tangent(fp)
             w = h.wdv[e, q]
             for b in range(8):
                 gb = h.grads[e, q, b]
                 for j in range(3):
-                    dP = w * fibre_stress_derivative(fp, j, gb)
+                    dP = w * tangent_direction(Af, j, gb)
                     for a in range(b + 1):
                         col = dP * h.grads[e, q, a]
                         for i in range(3):
