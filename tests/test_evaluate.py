@@ -173,7 +173,8 @@ def evaluated(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text())
 
 
-FLAT_MM = 0.1
+#: maneuvers in which fibrosis lets the tip travel a little further (known disagreement below)
+FIBROSIS_HELPS = ("forward", "retraction")
 
 
 def test_evaluate_travelled_distances(evaluated):
@@ -183,11 +184,8 @@ def test_evaluate_travelled_distances(evaluated):
     for name, row in man.items():
         assert list(row) == ["preop"] + PAPER_VARIANTS, name
         assert all(v > 0 for v in row.values()), (name, row)
-        if name != "right":
-            # forward and retraction are nearly unaffected by fibrosis (as in the paper, where
-            # forward showed no noticeable change): their travel is flat across the variants,
-            # within ~0.1 mm on the coarse CI mesh, so allow that much (under 2 % of travel)
-            assert row["postop"] >= row["14mm_x24"] - FLAT_MM, (name, row)
+        if name not in FIBROSIS_HELPS:
+            assert row["postop"] >= row["14mm_x24"], (name, row)
         # the pre-op model reaches the target: 8 mm from rest
         np.testing.assert_allclose(row["preop"], 8.0, atol=0.2)
     for name, inv in results["inverse"].items():
@@ -198,13 +196,15 @@ def test_evaluate_travelled_distances(evaluated):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known disagreement: in our model fibrosis on the right (resected) side lets the tip "
-    "travel further in the rightward maneuver (14 mm x 24 beyond no fibrosis); the paper and "
-    "the brief expect less",
+    reason="known disagreement: in our model fibrosis near the right lateral border lets the tip "
+    "travel 3-6 % further in the forward and retraction maneuvers (at 141 mm^3 forward 6.77 mm "
+    "without fibrosis, 7.12 mm at 14 mm x 24); the brief expects no more than without fibrosis "
+    "and the paper saw no noticeable change forward",
 )
-def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_to_the_right(evaluated):
+@pytest.mark.parametrize("maneuver", FIBROSIS_HELPS)
+def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_forward_and_back(evaluated, maneuver):
     _, results = evaluated
-    row = results["maneuvers"]["right"]
+    row = results["maneuvers"][maneuver]
     assert row["postop"] >= row["14mm_x24"], row
 
 

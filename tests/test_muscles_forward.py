@@ -80,17 +80,22 @@ def test_zero_excitation_is_the_passive_solution(model):
     for exc in ({}, {"GGP": 0.0, "STY_L": 0.0}):
         res = simulate_static(model, exc)
         np.testing.assert_allclose(res.x, passive.x, atol=1e-12)
-    # string muscles have no passive force, so the reference model at rest is the plain tissue
-    # model under gravity; the voxel model's fibres keep their passive Blemker stress
+    # neither the strings nor the element fibres (active-only Blemker law, P1 = 0) carry a
+    # passive stress, so at rest both models are the plain tissue model under gravity
     from sim.fem.model import FEModel
 
     plain = solve_static(FEModel.from_mesh(model.mesh))
-    if model.kind == "reference":
-        np.testing.assert_allclose(passive.x, plain.x, atol=1e-10)
-    else:
+    np.testing.assert_allclose(passive.x, plain.x, atol=1e-10)
+    if model.kind == "voxel":
+        # Blemker's passive fibre stress (P1 = 0.05) would stiffen the tissue: less sag
         fibres = fe_model(model, np.zeros(len(model.bundle_names)), True).fibres
-        with_fibres = solve_static(FEModel.from_mesh(model.mesh, fibres=fibres))
-        np.testing.assert_allclose(passive.x, with_fibres.x, atol=1e-10)
+        stiff = solve_static(FEModel.from_mesh(model.mesh, fibres=fibres))  # default P1
+
+        def sag(x):
+            return float(np.max(model.mesh.nodes[:, 2] - x[:, 2]))
+
+        assert model.fibre_law.p1 == 0.0
+        assert sag(stiff.x) < 0.95 * sag(passive.x)
 
 
 def test_bad_excitations_raise_before_solving(model):
@@ -186,7 +191,9 @@ def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_sta
     assert res.static.load_factors == (1.0,)
     norms = np.array(res.static.residual_norms)
     assert norms[-1] <= res.static.tolerance
-    assert norms[-1] / norms[-2] < 1e-2  # the last step is a Newton step near the solution
+    # near the solution a Newton step gains more than 100x (the very last step may reuse that
+    # step's factorisation, a quasi-Newton step that gains less)
+    assert np.min(norms[-2:] / norms[-3:-1]) < 1e-2, norms
     passive = simulate_static(model, {})
     other = simulate_static(model, {"HG": 0.5}, start=passive.x)
     np.testing.assert_allclose(other.x, res.x, atol=1e-3 * MM)  # Newton tolerance: ~0.4 um

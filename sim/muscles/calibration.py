@@ -18,17 +18,17 @@ bundle removes that part of its force instead of being calibrated away).
    ``V_b`` is the volume of the bundle in the pre-operative muscle field (its sample count times
    the lattice cell volume), not of any one voxel mesh.
 
-2. **Equal response** (what the models use). Equal work ignores that the voxel model's tissue
-   is stiffer than the reference's: the Blemker law's passive fibre stress (``sigma_max *
-   fp(r)``, up to ~30x the Mooney-Rivlin stiffness along stretched fibres) resists every motion,
-   and the string muscles have none. So each bilateral group gets one factor ``k_g`` on the
+2. **Equal response** (used when :data:`CALIBRATION_PATH` exists; none is shipped). Equal
+   work ignores how the voxel mesh and fibre field differ from the reference's (and, until
+   the element muscles became active-only in December 2026, the Blemker passive fibre stress
+   ``sigma_max * fp(r)``, up to ~30x the Mooney-Rivlin stiffness along stretched fibres, which
+   the string muscles do not have). So each bilateral group gets one factor ``k_g`` on the
    equal-work stress of its bundles (the same on both sides), found by matching the reference
    model's response: with the group at the reference excitation (50 %, or just below
    instability), the voxel model's displacement of the tracked points from its passive
    equilibrium (the tongue tip; for TRANS and VERT two lateral points) has the same component
    along the reference displacement as the reference's. The root is found by secant steps on
-   ``log k_g`` with forward static solves, group after group (Gauss-Seidel: a factor changes the
-   passive stiffness every other group works against), at 16 mm^3;
+   ``log k_g`` with forward static solves, group after group (Gauss-Seidel), at 16 mm^3;
    :func:`sim.studies.reference_comparison.calibrate_muscles` does it and ``glossplan study
    calibrate-muscles`` writes the file. The stored file (:data:`CALIBRATION_PATH`) keeps the
    per-bundle stresses, the factors, and the provenance (element size, method, and per group

@@ -13,6 +13,10 @@ bundle (``GGP_L``). A bundle's excitation is the sum of its own value and its gr
 to 1 (ArtiSynth adds exciter and bundle excitations). Activation stiffening (ArtiSynth's
 ``FemMuscleStiffener``): each element's Mooney-Rivlin coefficients and bulk modulus are scaled
 by ``1 + 9 a``, ``a`` the summed excitation of the bundles in the element, clipped to [0, 1].
+
+The element muscles' Blemker law is active only (:data:`FIBRE_LAW`, P1 = 0): the passive
+tissue response is the Mooney-Rivlin material's, which Buchaillard et al. fitted for the whole
+tongue, muscles included, and the reference model's strings carry no passive stress either.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from sim.fem.material import BlemkerParams
 from sim.hexmesh import EmbeddedPoints, HexMesh
 from sim.muscle_field import MuscleField
 from sim.muscles.calibration import (
@@ -49,6 +54,15 @@ class ExcitationError(ValueError):
     """Excitations name an unknown muscle or a value outside [0, 1]."""
 
 
+FIBRE_LAW = BlemkerParams(p1=0.0)
+"""The Blemker law of the element muscles: active fibre stress only (no passive fibre
+stress, P1 = 0). Blemker 2005's passive term (P1 = 0.05, scaled by each bundle's σmax as in
+ArtiSynth) would add stiffness on top of a tissue law fitted with the muscles in it: 4-80 kPa
+initial slope along stretched fibres against a shear modulus of about 2 kPa. With it, the
+voxel tongue's tip sagged (-0.70, -3.76) mm (x, z) under gravity at 16 mm^3 against the
+reference model's (-1.11, -4.63); without it, (-1.01, -4.89)."""
+
+
 @dataclass(frozen=True)
 class TongueModel:
     """A muscle-driven tongue.
@@ -59,6 +73,7 @@ class TongueModel:
     by the Blemker law (empty for the reference model) with ``sigma_max`` (B,) Pa per bundle.
     ``strings``: string muscles bound to the mesh. ``members`` (E, B) bool: which bundles each
     element belongs to (for activation stiffening). ``voxel``: the voxel mesh, if any.
+    ``fibre_law``: the element muscles' Blemker constants (:data:`FIBRE_LAW`).
     """
 
     kind: str
@@ -71,6 +86,7 @@ class TongueModel:
     members: np.ndarray
     activation_stiffening: bool = True
     voxel: VoxelMesh | None = None
+    fibre_law: BlemkerParams = FIBRE_LAW
 
     @property
     def discretization(self):
@@ -357,6 +373,7 @@ def fe_model(model: TongueModel, excitation: np.ndarray, gravity: bool = True, m
         material=material or MooneyRivlin(),
         stiffness_scale=model.stiffness_scale(u),
         fibres=fibres,
+        blemker=model.fibre_law,
         gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0),
         discretization=model.discretization,
     )
