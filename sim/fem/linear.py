@@ -127,7 +127,9 @@ class _AnalysisPool:
     matrix type, precision and sparsity pattern, so that a new factorisation of a known
     pattern (the next static solve or time stream on the same mesh) skips the analysis:
     0.4-0.9 s at 16 mm^3, against 0.35 s for the numeric factorisation. At most ``limit``
-    handles are kept (an analysis takes a few MB); the least recently parked goes first."""
+    handles are kept, the least recently parked going first: an analysis of the 16 mm^3
+    tongue keeps about 40 MB (measured; Pardiso reports 29 MB of permanent symbolic memory),
+    so the pool holds at most about 0.3 GB. :meth:`clear` frees them all."""
 
     def __init__(self, limit: int = 8) -> None:
         self.limit = limit
