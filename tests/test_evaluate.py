@@ -198,7 +198,7 @@ def test_evaluate_travelled_distances(evaluated):
     strict=True,
     reason="known disagreement: in our model fibrosis near the right lateral border lets the tip "
     "travel a little further forward, to the right and back (at 141 mm^3: right 6.52 mm without "
-    "fibrosis, 6.60 mm at 14 mm x 24; forward and retraction 3-6 % further); the brief expects "
+    "fibrosis, 6.60 mm at 14 mm x 24; forward 5 % and retraction 1-3 % further); the brief expects "
     "no more than without fibrosis, and the paper saw no noticeable change forward",
 )
 @pytest.mark.parametrize("maneuver", FIBROSIS_HELPS)
