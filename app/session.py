@@ -384,7 +384,8 @@ class Session:
         self._last_used = self._clock()
         with self._lock:
             records = list(self._records)
-            active = self._active.to_dict() if self._active else None
+            busy_with = self._busy_with()
+            active = busy_with.to_dict() if busy_with else None
         jobs = self.jobs()
         return {
             "session_id": self.id,
@@ -659,11 +660,19 @@ class Session:
         if job and job["status"] == "done" and job["kind"] != "restore":
             self._emit({"type": "plan", "state": self.state()})
 
+    def _busy_with(self) -> Job | None:
+        """The job the plan is busy with, or None. A job reads done once its commit ran,
+        a moment before the worker has published its final event and cleared ``_active``; it
+        no longer holds the plan then (a caller polling the job saw it done and may go on)."""
+        job = self._active
+        return job if job is not None and not job.finished else None
+
     def _check_idle(self) -> None:
-        if self._active is not None:
+        job = self._busy_with()
+        if job is not None:
             raise Conflict(
-                f"the session is busy with job '{self._active.id}' ({self._active.kind}"
-                f"{' ' + self._active.step if self._active.step else ''}); wait for it or "
+                f"the session is busy with job '{job.id}' ({job.kind}"
+                f"{' ' + job.step if job.step else ''}); wait for it or "
                 "cancel it",
                 "busy",
             )
