@@ -168,3 +168,49 @@ def test_kernels_split_over_threads_give_the_same_forces_and_tangent(monkeypatch
     np.testing.assert_allclose(k3, k1, rtol=0, atol=1e-12 * np.abs(k1).max())
     np.testing.assert_array_equal(theta3, theta1)
     np.testing.assert_array_equal(j3, j1)
+
+
+def test_volume_rate_is_the_derivative_of_the_volume_ratios():
+    model, rng = _model(seed=6)
+    ev = Evaluator(model)
+    x = _deformed(model, rng, amp=0.15)
+    d = rng.standard_normal(x.shape) * 1e-3
+    theta, rate = ev.volume_rate(x, d)
+    np.testing.assert_allclose(theta, ev.forces(x)[1], rtol=1e-13)
+    eps = 1e-6
+    fd = (ev.forces(x + eps * d)[1] - ev.forces(x - eps * d)[1]) / (2 * eps)
+    np.testing.assert_allclose(rate, fd, rtol=1e-6, atol=1e-9 * np.abs(fd).max())
+
+
+def test_tangent_with_given_pressures_changes_only_the_geometric_volume_term():
+    """K(x; p) - K(x) = Σ_e (p_e - sκ(θ_e - 1)) ∂²v_e/∂x², with ∂²v_e/∂x² from finite
+    differences of the volume gradient (the pressure force per unit pressure)."""
+    model, rng = _model(with_fibres=False, seed=7)
+    ev = Evaluator(model)
+    x = _deformed(model, rng, amp=0.15)
+    theta = ev.forces(x)[1]
+    p_disp = model.scale * model.material.kappa * (theta - 1.0)
+    p = p_disp + rng.uniform(-500.0, 500.0, theta.shape)
+    K_p = ev.disc.matrix(ev.tangent_values(x, pressure=p))
+    K = ev.tangent(x)
+    w = p - p_disp
+    d = rng.standard_normal(x.shape)
+    eps = 1e-7
+
+    def pressure_force(y):
+        """Σ_e w_e ∂v_e/∂y from the NumPy element gradients, v_e = Σ_q w_q det F_q."""
+        dd = model.discretization
+        F = np.einsum("ena,eqnb->eqab", y[model.mesh.hexes], dd.grads)
+        J = np.linalg.det(F)
+        g = np.linalg.inv(F).transpose(0, 1, 3, 2)
+        fe = np.einsum("eq,eq,eqij,eqnj->eni", dd.wdv, J, g, dd.grads) * w[:, None, None]
+        f = np.zeros_like(y)
+        np.add.at(f, model.mesh.hexes, fe)
+        return f
+
+    fd = (pressure_force(x + eps * d) - pressure_force(x - eps * d)) / (2 * eps)
+    np.testing.assert_allclose(
+        (K_p - K) @ d.ravel(), fd.ravel(), rtol=1e-6, atol=1e-7 * np.abs(fd).max()
+    )
+    with pytest.raises(ValueError, match="one value per element"):
+        ev.tangent_values(x, pressure=p[:-1])

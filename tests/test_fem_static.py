@@ -136,3 +136,18 @@ def test_bad_model_inputs_are_rejected():
         FEModel.from_mesh(mesh, stiffness_scale=np.ones(3))
     with pytest.raises(ValueError, match="out of range"):
         FEModel.from_mesh(mesh, fibres=FibreEntries([5], [[1.0, 0.0, 0.0]], [0.5], [1e5]))
+
+
+def test_mixed_pressure_newton_reaches_the_displacement_formulations_equilibrium():
+    """Iterating the element pressures (the default) changes the path, not the equilibrium:
+    a nearly incompressible cantilever under gravity ends where the displacement
+    formulation's Newton ends."""
+    model = _cantilever((8, 2, 2)).with_gravity((0.0, 0.0, -9.81 * 5))
+    mixed = solve_static(model, options=NewtonOptions(rtol=1e-9))
+    plain = solve_static(model, options=NewtonOptions(rtol=1e-9, mixed=False))
+    assert mixed.converged and plain.converged
+    sag = np.abs(mixed.x - model.mesh.nodes).max()
+    assert sag > 5e-3  # a large deflection, where the pressure's path matters
+    np.testing.assert_allclose(mixed.x, plain.x, atol=1e-7 * sag)
+    np.testing.assert_allclose(mixed.volume_ratio, plain.volume_ratio, atol=1e-9)
+    np.testing.assert_allclose(mixed.volume_ratio, 1.0, atol=0.02)

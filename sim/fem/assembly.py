@@ -191,12 +191,18 @@ class Evaluator:
         return kernels.launch_forces(self._positions(x), self.hex, self.params, d, self.device)
 
     def tangent_values(
-        self, x: np.ndarray, excitation: np.ndarray | None = None, u_scale: float = 1.0
+        self,
+        x: np.ndarray,
+        excitation: np.ndarray | None = None,
+        u_scale: float = 1.0,
+        pressure: np.ndarray | None = None,
     ) -> np.ndarray:
-        """(nnz,) values of the tangent ∂²Π/∂x² on :attr:`Discretization.indices`."""
+        """(nnz,) values of the tangent ∂²Π/∂x² on :attr:`Discretization.indices`.
+        ``pressure`` (E,) Pa replaces sκ(θ-1) in the geometric volumetric term (mixed
+        Newton; see :func:`sim.fem.kernels.launch_tangent`)."""
         d = self._model_arrays(excitation, u_scale)
         return kernels.launch_tangent(
-            self._positions(x), self.hex, self.params, d, self.disc.nnz, self.device
+            self._positions(x), self.hex, self.params, d, self.disc.nnz, self.device, pressure
         )
 
     def tangent(
@@ -204,6 +210,12 @@ class Evaluator:
     ) -> sp.csr_matrix:
         """(3N, 3N) CSR tangent stiffness ∂²Π/∂x² (no boundary conditions applied)."""
         return self.disc.matrix(self.tangent_values(x, excitation, u_scale))
+
+    def volume_rate(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Element volume ratios θ (E,) at x and their derivatives along dx (N, 3): dθ·dx."""
+        return kernels.launch_volume_rate(
+            self._positions(x), self._positions(dx), self.hex, self.device
+        )
 
     def fibre_force_per_excitation(self, x: np.ndarray) -> np.ndarray:
         """(M, 8, 3): force on the 8 nodes of its element that fibre entry k's active stress

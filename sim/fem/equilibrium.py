@@ -68,9 +68,12 @@ class EquilibriumSystem:
         r = np.where(self.free, f_int - f_ext, 0.0)
         return r, bool(np.all(jmin > 0)), theta
 
-    def tangent(self, x: np.ndarray, lam: float = 1.0) -> tuple[sp.csr_matrix, bool]:
-        """(K with Dirichlet rows/columns, symmetric?)."""
-        vals = self.ev.tangent_values(x, self.loads.excitation, lam)
+    def tangent(
+        self, x: np.ndarray, lam: float = 1.0, pressure: np.ndarray | None = None
+    ) -> tuple[sp.csr_matrix, bool]:
+        """(K with Dirichlet rows/columns, symmetric?); ``pressure``: see
+        :meth:`sim.fem.assembly.Evaluator.tangent_values`."""
+        vals = self.ev.tangent_values(x, self.loads.excitation, lam, pressure)
         self.assemblies += 1
         K = self.disc.matrix(self.disc.apply_dirichlet(vals))
         _, dK = self.external(x, lam) if self.loads.forces else (None, None)

@@ -70,14 +70,12 @@ class MaterialParams:
 
 
 @wp.func
-def mr_stress(F: wp.mat33d, m: MaterialParams):
-    """Deviatoric Mooney-Rivlin PK1 stress dW/dF."""
-    J = wp.determinant(F)
-    g = wp.transpose(wp.inverse(F))
+def mr_stress(F: wp.mat33d, g: wp.mat33d, j13: f64, m: MaterialParams):
+    """Deviatoric Mooney-Rivlin PK1 stress dW/dF, given g = F^-T and j13 = J^(-1/3)."""
     C = wp.transpose(F) * F
     I1 = wp.trace(C)
     I2 = f64(0.5) * (I1 * I1 - wp.ddot(C, C))
-    j23 = wp.pow(J, f64(-2.0) / f64(3.0))
+    j23 = j13 * j13
     j43 = j23 * j23
     dI2 = f64(2.0) * (I1 * F - F * C)
     d1 = j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * I1 * g)
@@ -367,12 +365,21 @@ def element_volume_ratio(x: wp.array(dtype=wp.vec3d), h: HexArrays, e: int):
 
 @wp.func
 def gauss_stress(F: wp.mat33d, p: f64, e: int, m: MaterialParams, d: ModelArrays):
-    """Total PK1 stress at a Gauss point: s P_mr + p J F^-T + Σ fibre stresses."""
+    """Total PK1 stress at a Gauss point: s P_mr + p J F^-T + Σ fibre stresses (F^-T,
+    det F and J^(-1/3) computed once for all terms)."""
     J = wp.determinant(F)
-    P = d.scale[e] * mr_stress(F, m) + (p * J) * wp.transpose(wp.inverse(F))
+    g = wp.transpose(wp.inverse(F))
+    j13 = wp.pow(J, f64(-1.0) / f64(3.0))
+    P = d.scale[e] * mr_stress(F, g, j13, m) + (p * J) * g
     for k in range(d.start[e], d.start[e + 1]):
-        ff = fibre_force(F, d.direction[k], d.u_scale * d.excitation[k], d.sigma_max[k], m)
-        P += ff[0] * stretch_gradient(F, d.direction[k])
+        a0 = d.direction[k]
+        fa0 = F * a0
+        lam = wp.length(fa0)
+        r = j13 * lam / m.lambda_opt
+        u = d.u_scale * d.excitation[k]
+        f = d.sigma_max[k] * (u * blemker_active(r)[0] + blemker_passive(r, m)[0]) / m.lambda_opt
+        # f dλ̄/dF, dλ̄/dF = J^(-1/3) a⊗a0 - (λ̄/3) F^-T (as stretch_gradient)
+        P += f * (j13 * wp.outer(fa0 / lam, a0) - (j13 * lam / f64(3.0)) * g)
     return P
 
 
@@ -410,6 +417,7 @@ def tangent_kernel(
     h: HexArrays,
     m: MaterialParams,
     d: ModelArrays,
+    pressure: wp.array(dtype=f64),
     offset: int,
     k_out: wp.array(dtype=f64),
 ):
@@ -419,6 +427,8 @@ def tangent_kernel(
         return
     s = d.scale[e]
     p = s * m.kappa * (tj[0] - f64(1.0))
+    if pressure.shape[0] > 0:
+        p = pressure[e]  # a mixed (u, p) Newton's iterated pressure
     # volumetric part: (sκ/V) dv⊗dv + p d²v with dv/dx_a = Σ_q w J F^-T ∇N_a
     bv = mat83d()
     Ke = mat2424d()
@@ -470,6 +480,29 @@ def tangent_kernel(
                         wp.atomic_add(k_out, pos + st_ * i + j, val)
                     if a != b and pos_t >= 0:
                         wp.atomic_add(k_out, pos_t + st_t * j + i, val)
+
+
+@wp.kernel(enable_backward=False)
+def volume_rate_kernel(
+    x: wp.array(dtype=wp.vec3d),
+    dx: wp.array(dtype=wp.vec3d),
+    h: HexArrays,
+    theta_out: wp.array(dtype=f64),
+    rate_out: wp.array(dtype=f64),
+):
+    """θ_e = v_e/V_e at x and its derivative along dx, (1/V_e) Σ_q w J F^-T : ∇dx."""
+    e = wp.tid()
+    v = f64(0.0)
+    dv = f64(0.0)
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        dF = gauss_F(dx, h, e, q)
+        J = wp.determinant(F)
+        v += h.wdv[e, q] * J
+        if J > f64(0.0):
+            dv += h.wdv[e, q] * J * wp.trace(wp.inverse(F) * dF)
+    theta_out[e] = v / h.vol0[e]
+    rate_out[e] = dv / h.vol0[e]
 
 
 @wp.kernel(enable_backward=False)
@@ -563,13 +596,27 @@ def launch_forces(x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, 
 
 
 def launch_tangent(
-    x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, nnz: int, device: str
+    x: wp.array,
+    h: HexArrays,
+    m: MaterialParams,
+    d: ModelArrays,
+    nnz: int,
+    device: str,
+    pressure: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(nnz,) CSR values of the tangent stiffness on the pattern that ``h.base`` encodes."""
+    """(nnz,) CSR values of the tangent stiffness on the pattern that ``h.base`` encodes.
+    ``pressure`` (E,) Pa: the element pressures of the geometric stiffness term p ∂²v/∂x²
+    (default: the displacement formulation's sκ(θ-1))."""
+    p = np.zeros(0) if pressure is None else np.asarray(pressure, dtype=float)
+    if p.size and p.shape != (h.nodes.shape[0],):
+        raise ValueError(f"pressure must have one value per element, got {p.shape}")
+    p_arr = wp.array(p, dtype=f64, device=device)
 
     def launch(offset: int, size: int) -> np.ndarray:
         k = wp.zeros(nnz, dtype=f64, device=device)
-        wp.launch(tangent_kernel, dim=size, inputs=[x, h, m, d, offset], outputs=[k], device=device)
+        wp.launch(
+            tangent_kernel, dim=size, inputs=[x, h, m, d, p_arr, offset], outputs=[k], device=device
+        )
         return k.numpy()
 
     parts = _run_ranges(launch, _element_ranges(h.nodes.shape[0], device))
@@ -577,6 +624,15 @@ def launch_tangent(
     for p in parts[1:]:
         out += p
     return out
+
+
+def launch_volume_rate(x: wp.array, dx: wp.array, h: HexArrays, device: str):
+    """(θ (E,), dθ/dx · dx (E,)) as NumPy arrays."""
+    n_el = h.nodes.shape[0]
+    theta = wp.zeros(n_el, dtype=f64, device=device)
+    rate = wp.zeros(n_el, dtype=f64, device=device)
+    wp.launch(volume_rate_kernel, dim=n_el, inputs=[x, dx, h], outputs=[theta, rate], device=device)
+    return theta.numpy(), rate.numpy()
 
 
 def launch_fibre_unit_forces(

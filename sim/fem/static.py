@@ -128,7 +128,9 @@ class NewtonOptions:
     most residual evaluations per line search; ``reuse_ratio``: the tangent factorisation is
     kept for the next iteration when the last full step reduced ‖R‖ by at least this factor
     (a fresh tangent is taken as soon as a reused one makes poor progress);
-    ``secant_pairs``: L-BFGS pairs that correct a reused factorisation (0: chord steps).
+    ``secant_pairs``: L-BFGS pairs that correct a reused factorisation (0: chord steps);
+    ``mixed``: iterate the element pressures alongside the positions (see :func:`newton`;
+    False: the tangent's pressure is sκ(θ-1) at each iterate).
     """
 
     rtol: float = 1e-6
@@ -138,6 +140,7 @@ class NewtonOptions:
     line_search_steps: int = 8
     reuse_ratio: float = 0.6
     secant_pairs: int = 8
+    mixed: bool = True
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -268,6 +271,21 @@ def newton(system, x, lam, tol, factor, opts, norms):
     factorisation is corrected by L-BFGS from the secant pairs of the steps taken since it
     was made (:mod:`sim.fem.secant`): quasi-Newton instead of chord steps.
 
+    Mixed (u, p) Newton: the element pressures p are iterated alongside x. Condensing the
+    pressure equation θ_e - 1 - p_e/(sκ) = 0 element by element gives the displacement
+    formulation's residual on the right-hand side, so the direction differs only in the
+    geometric volumetric stiffness p ∂²v/∂x², taken at the iterated pressure, which after a
+    step is the linearised sκ(θ(x) + dθ·dx - 1) instead of sκ(θ(x+dx) - 1). The latter
+    carries the second-order volume error of a step, several kPa after the first step from
+    rest at κ = 100 C10: it made the second tangent indefinite, so its step was short. The
+    linearised pressure is kept only after a full step (the linear model was trusted); after
+    a cut step it is reset to sκ(θ - 1) (without that, a floppy cantilever's tiny steps kept
+    the rest pressure and never got anywhere). At 16 mm^3 under gravity this takes 7
+    iterations and 3 factorisations instead of 11 and 6; with one muscle group at 50 % it
+    takes as many or fewer factorisations for 9 of 11 groups (HG 37 instead of 92, MH 15
+    instead of 39), one more for TRANS and 5 % more for STY. The iterated pressure
+    converges to sκ(θ - 1) with x, so the equilibrium is the same.
+
     (GMRES on the new Newton matrix preconditioned by the held factorisation was tried and
     measured at 16 mm^3: it needs about 12 iterations to 1e-3, which cost as much as a
     factorisation, and it failed on half of the iterations, so it was left out.)
@@ -276,9 +294,11 @@ def newton(system, x, lam, tol, factor, opts, norms):
     def residual(y):
         return system.residual(y, lam)[:2]
 
-    r, valid = residual(x)
+    r, valid, theta = system.residual(x, lam)
     if not valid:
         return x, False, 0
+    skappa = system.model.scale * system.model.material.kappa
+    pressure = skappa * (theta - 1.0)
     rn = system.norm(r)
     norms.append(rn)
     shift = NewtonShift.for_mesh(system.model.mesh)
@@ -289,7 +309,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
         fresh = not factor.reusable
         if fresh:
             memory.reset()
-            K, sym = system.tangent(x, lam)
+            K, sym = system.tangent(x, lam, pressure=pressure if opts.mixed else None)
             try:
                 dx = shift.direction(factor, K, sym, -r.reshape(-1))
             except SingularMatrixError:
@@ -306,6 +326,12 @@ def newton(system, x, lam, tol, factor, opts, norms):
             factor.reusable = False
             continue
         alpha, r_new, rn_new = step
+        if opts.mixed and alpha == 1.0:  # the linear model was trusted: its pressure too
+            theta, rate = system.ev.volume_rate(x, dx)
+            pressure = skappa * (theta + rate - 1.0)
+        elif opts.mixed:  # a cut step: the nonlinearity matters, take the actual pressure
+            theta = system.ev.volume_rate(x + alpha * dx, np.zeros_like(dx))[0]
+            pressure = skappa * (theta - 1.0)
         # chord steps while they pay; true Newton directions (quadratic convergence) past half
         # the budget
         factor.reusable = (
