@@ -19,11 +19,12 @@ The Newton matrix M (1/dt² + α/dt) + (1 + β/dt) K(x0) of some step's start x0
 factorised and reused across iterations and steps (a chord method) for as long as the
 iterations converge quickly; a stalled iteration refactorises it at the current step's
 start (and, if that is not enough, uses the exact Jacobian at the current iterate), at least
-every ``refresh_steps`` steps. Between factorisations the steps are quasi-Newton: L-BFGS
-corrections of the held matrix from the accepted steps' secant pairs (:mod:`sim.fem.secant`;
-G is the gradient of an incremental potential, so its Jacobian is symmetric). Each step's
-iterations start from the constant-velocity predictor x0 + dt v0 when its residual is below
-that of x0 itself. The Newton matrix only steers the iterations: the physics is the same
+every ``refresh_steps`` steps (a due refresh waits for the next step that needs an
+iteration). Between factorisations the steps are quasi-Newton: L-BFGS corrections of the
+held matrix from the accepted steps' secant pairs (:mod:`sim.fem.secant`; G is the
+gradient of an incremental potential, so its Jacobian is symmetric). Each step's iterations
+start from the constant-velocity predictor x0 + dt v0 when its residual is below that of
+x0 itself. The Newton matrix only steers the iterations: the physics is the same
 whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
@@ -166,9 +167,8 @@ def simulate(
                 K, sym = system.tangent(y, 1.0)
                 factor.factorize(mass_diag + K + (beta / dt) * K0, symmetric=sym and sym0)
 
-            if age is None or (opts.refresh_steps and age >= opts.refresh_steps):
-                refresh(x)
-                age = 0
+            # a due refresh waits until the step needs an iteration (a settled step needs none)
+            due = age is None or bool(opts.refresh_steps and age >= opts.refresh_steps)
             r_start = system.residual(x_start, 1.0)[0]
 
             def residual(
@@ -208,7 +208,8 @@ def simulate(
                         f"iterations (residual {rn:.3g} N, tolerance {tol:.3g} N)"
                     )
                 its += 1
-                if not factor.reusable:
+                if due or not factor.reusable:
+                    due = False
                     try:
                         refresh(y)
                     except SingularMatrixError as exc:
@@ -235,7 +236,8 @@ def simulate(
                 fresh = False
                 y, rn = y + a * dx, rn_new
             factor.reusable = True
-            age += 1
+            if age is not None:
+                age += 1
             v = np.where(free, (y - x_start) / dt, 0.0)
             x, t = y, t1
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
