@@ -66,6 +66,8 @@ class Page:
                 "--no-first-run",
                 f"--user-data-dir={self.profile.name}",
                 f"--remote-debugging-port={self.port}",
+                # chromium 111+ refuses DevTools websockets from other origins without it
+                "--remote-allow-origins=*",
                 f"--window-size={WIDTH},{HEIGHT}",
                 "about:blank",
             ],
