@@ -7,12 +7,17 @@ asked for, reports the median time of ``--repeats`` evaluations (kernels compile
 checks that the devices agree (max relative difference against the first device).
 
     python benchmarks/bench_kernels.py --devices cpu,cuda --element-volumes 16,4,1
+
+``--save-meshes DIR`` writes the voxel meshes it builds (``voxel_<mm3>.npz``) and
+``--meshes DIR`` reads them instead of building them, for a GPU machine without the mesh
+pipeline's dependencies (trimesh, manifold3d): only Warp, NumPy and SciPy are needed there.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -43,13 +48,15 @@ def main() -> None:
     parser.add_argument("--devices", default="cpu")
     parser.add_argument("--element-volumes", default="16")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--meshes", help="read voxel_<mm3>.npz meshes from this folder")
+    parser.add_argument("--save-meshes", help="write the voxel meshes built to this folder")
     args = parser.parse_args()
 
     import warp as wp
 
     from sim.fem.assembly import Evaluator
     from sim.fem.model import FEModel
-    from sim.tongue import preop_voxel_mesh
+    from sim.hexmesh import HexMesh
 
     wp.init()
     devices = args.devices.split(",")
@@ -60,7 +67,22 @@ def main() -> None:
         "cases": [],
     }
     for ev in (float(v) for v in args.element_volumes.split(",")):
-        mesh = preop_voxel_mesh(ev * 1e-9).mesh
+        name = f"voxel_{ev:g}.npz"
+        if args.meshes:
+            with np.load(os.path.join(args.meshes, name)) as z:
+                mesh = HexMesh(z["nodes"], z["hexes"], z["fixed"])
+        else:
+            from sim.tongue import preop_voxel_mesh
+
+            mesh = preop_voxel_mesh(ev * 1e-9).mesh
+        if args.save_meshes:
+            os.makedirs(args.save_meshes, exist_ok=True)
+            np.savez(
+                os.path.join(args.save_meshes, name),
+                nodes=mesh.nodes,
+                hexes=mesh.hexes,
+                fixed=mesh.fixed,
+            )
         model = FEModel.from_mesh(mesh)
         x = _deformed(np.asarray(mesh.nodes))
         case = {
