@@ -77,11 +77,18 @@ class DynamicsOptions:
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
     least this often (None: only when needed); ``secant_pairs``: L-BFGS pairs kept between
     factorisations (0: plain chord steps); ``predictor``: start each step from x0 + dt v0
-    when that is better than x0."""
+    when that is better than x0.
+
+    ftol = 1e-6 is the static solver's tolerance (rtol 1e-6 of the gravity force): at
+    16 mm^3 a step's force imbalance of 1e-6 ‖f_gravity‖ (12 nN) moves the tongue by about
+    0.002 µm. (It was 1e-7, which cost an iteration a step while the tongue crept at µm/s
+    towards rest.) A predictor x0 + dt v0 + dt²/2 a0 (a0 from the last step's change of
+    velocity) was tried: 124 instead of 144 iterations in 1 s of sag at 16 mm^3, but more
+    iterations a step on a floppy cantilever, so it was left out."""
 
     dt: float = 0.01
     rtol: float = 1e-3
-    ftol: float = 1e-7
+    ftol: float = 1e-6
     atol: float = 1e-12
     max_iterations: int = 20
     reuse_ratio: float = 0.5
