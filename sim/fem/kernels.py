@@ -436,7 +436,12 @@ def tangent_kernel(
         F = gauss_F(x, h, e, q)
         w = h.wdv[e, q]
         st = mr_point(F, m)
-        A = mr_stress_tangent(st, m)
+        # the point's whole material tangent: s A_mr + Σ_fibres A_f (dP[e_j ⊗ g] is linear
+        # in the 9x9 tangent, so the fibres join before the 24 directions)
+        A = s * mr_stress_tangent(st, m)
+        for k in range(d.start[e], d.start[e + 1]):
+            uk = d.u_scale * d.excitation[k]
+            A = A + fibre_stress_tangent(fibre_point(F, d.direction[k], uk, d.sigma_max[k], m))
         wJ = w * wp.determinant(F)
         sg = mat83d()
         for a in range(8):
@@ -445,27 +450,13 @@ def tangent_kernel(
         for b in range(8):
             gb = h.grads[e, q, b]
             for j in range(3):
-                dP = (s * w) * tangent_direction(A, j, gb)
+                dP = w * tangent_direction(A, j, gb)
                 for a in range(b + 1):  # blocks a <= b; the tangent is symmetric
                     col = dP * h.grads[e, q, a]
                     for i in range(3):
                         Ke[3 * a + i, 3 * b + j] += col[i] + (wJ * p) * (
                             sg[a, i] * sg[b, j] - sg[b, i] * sg[a, j]
                         )
-    for k in range(d.start[e], d.start[e + 1]):
-        uk = d.u_scale * d.excitation[k]
-        for q in range(8):
-            fp = fibre_point(gauss_F(x, h, e, q), d.direction[k], uk, d.sigma_max[k], m)
-            Af = fibre_stress_tangent(fp)
-            w = h.wdv[e, q]
-            for b in range(8):
-                gb = h.grads[e, q, b]
-                for j in range(3):
-                    dP = w * tangent_direction(Af, j, gb)
-                    for a in range(b + 1):
-                        col = dP * h.grads[e, q, a]
-                        for i in range(3):
-                            Ke[3 * a + i, 3 * b + j] += col[i]
     kv = s * m.kappa / h.vol0[e]
     for b in range(8):
         for a in range(b + 1):
