@@ -53,7 +53,10 @@ class Page:
         import websocket
 
         self.port = free_port()
-        self.profile = tempfile.TemporaryDirectory(prefix="glossplan-chromium-")
+        # chromium's child processes can still write to the profile while it is removed
+        self.profile = tempfile.TemporaryDirectory(
+            prefix="glossplan-chromium-", ignore_cleanup_errors=True
+        )
         self.proc = subprocess.Popen(
             [
                 binary,

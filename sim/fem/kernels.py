@@ -198,11 +198,9 @@ def blemker_passive(r: f64, m: MaterialParams):
 
 
 @wp.func
-def fibre_force(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams):
-    """Blemker fibre: returns (f, df/dλ̄) with f = σmax (u fa(r) + fp(r)) / λopt."""
-    J = wp.determinant(F)
-    lam = wp.length(F * a0)
-    lb = wp.pow(J, f64(-1.0) / f64(3.0)) * lam
+def fibre_force(lb: f64, u: f64, smax: f64, m: MaterialParams):
+    """Blemker fibre at stretch λ̄ = lb: returns (f, df/dλ̄) with
+    f = σmax (u fa(r) + fp(r)) / λopt, r = λ̄/λopt."""
     r = lb / m.lambda_opt
     act = blemker_active(r)
     pas = blemker_passive(r, m)
@@ -212,15 +210,12 @@ def fibre_force(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams
 
 
 @wp.func
-def stretch_gradient(F: wp.mat33d, a0: wp.vec3d):
-    """dλ̄/dF = J^(-1/3) a⊗a0 - (λ̄/3) F^-T for λ̄ = |F a0| J^(-1/3)."""
-    J = wp.determinant(F)
-    g = wp.transpose(wp.inverse(F))
+def stretch_gradient(F: wp.mat33d, g: wp.mat33d, j13: f64, a0: wp.vec3d):
+    """dλ̄/dF = J^(-1/3) a⊗a0 - (λ̄/3) F^-T for λ̄ = |F a0| J^(-1/3), given g = F^-T and
+    j13 = J^(-1/3)."""
     fa0 = F * a0
     lam = wp.length(fa0)
-    j13 = wp.pow(J, f64(-1.0) / f64(3.0))
-    a = fa0 / lam
-    return j13 * wp.outer(a, a0) - (j13 * lam / f64(3.0)) * g
+    return j13 * wp.outer(fa0 / lam, a0) - (j13 * lam / f64(3.0)) * g
 
 
 @wp.struct
@@ -249,8 +244,8 @@ def fibre_point(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams
     st.a0 = a0
     st.j13 = wp.pow(wp.determinant(F), f64(-1.0) / f64(3.0))
     st.lb = st.j13 * st.lam
-    st.dlb = st.j13 * wp.outer(st.a, a0) - (st.lb / f64(3.0)) * st.g
-    ff = fibre_force(F, a0, u, smax, m)
+    st.dlb = stretch_gradient(F, st.g, st.j13, a0)
+    ff = fibre_force(st.lb, u, smax, m)
     st.f = ff[0]
     st.df = ff[1]
     return st
@@ -373,13 +368,9 @@ def gauss_stress(F: wp.mat33d, p: f64, e: int, m: MaterialParams, d: ModelArrays
     P = d.scale[e] * mr_stress(F, g, j13, m) + (p * J) * g
     for k in range(d.start[e], d.start[e + 1]):
         a0 = d.direction[k]
-        fa0 = F * a0
-        lam = wp.length(fa0)
-        r = j13 * lam / m.lambda_opt
-        u = d.u_scale * d.excitation[k]
-        f = d.sigma_max[k] * (u * blemker_active(r)[0] + blemker_passive(r, m)[0]) / m.lambda_opt
-        # f dλ̄/dF, dλ̄/dF = J^(-1/3) a⊗a0 - (λ̄/3) F^-T (as stretch_gradient)
-        P += f * (j13 * wp.outer(fa0 / lam, a0) - (j13 * lam / f64(3.0)) * g)
+        lb = j13 * wp.length(F * a0)
+        ff = fibre_force(lb, d.u_scale * d.excitation[k], d.sigma_max[k], m)
+        P += ff[0] * stretch_gradient(F, g, j13, a0)
     return P
 
 
@@ -510,10 +501,13 @@ def fibre_unit_forces_kernel(
     e = element[k]
     for q in range(8):
         F = gauss_F(x, h, e, q)
-        if wp.determinant(F) > f64(0.0):
-            lb = wp.pow(wp.determinant(F), f64(-1.0) / f64(3.0)) * wp.length(F * direction[k])
+        J = wp.determinant(F)
+        if J > f64(0.0):
+            j13 = wp.pow(J, f64(-1.0) / f64(3.0))
+            g = wp.transpose(wp.inverse(F))
+            lb = j13 * wp.length(F * direction[k])
             fa = blemker_active(lb / m.lambda_opt)[0] * sigma_max[k] / m.lambda_opt
-            P = (h.wdv[e, q] * fa) * stretch_gradient(F, direction[k])
+            P = (h.wdv[e, q] * fa) * stretch_gradient(F, g, j13, direction[k])
             for a in range(8):
                 out[k, a] = out[k, a] - P * h.grads[e, q, a]
 
