@@ -84,10 +84,18 @@ class DynamicsOptions:
     0.002 µm. (It was 1e-7, which cost an iteration a step while the tongue crept at µm/s
     towards rest.) A predictor x0 + dt v0 + dt²/2 a0 (a0 from the last step's change of
     velocity) was tried: 124 instead of 144 iterations in 1 s of sag at 16 mm^3, but more
-    iterations a step on a floppy cantilever, so it was left out."""
+    iterations a step on a floppy cantilever, so it was left out.
+
+    rtol = 1e-2 (was 1e-3) keeps the iteration error an order of magnitude below the time
+    discretisation's own: at 16 mm^3, with GGP 0.5 and HG 0.2 ramped in over 0.1 s, the
+    trajectory differs from an rtol = 1e-3 run by at most 0.048 mm (during the onset; equal
+    states at the end), while dt = 0.005 s differs from dt = 0.01 s by 0.42 mm; 1 s of sag
+    under gravity differs by 1.3 µm (5 mm displacement) and takes 94 instead of 130
+    iterations. (Below about 1e-4 a step's iterations stall at the round-off of the
+    finite-difference damping force.)"""
 
     dt: float = 0.01
-    rtol: float = 1e-3
+    rtol: float = 1e-2
     ftol: float = 1e-6
     atol: float = 1e-12
     max_iterations: int = 20
@@ -148,6 +156,7 @@ def simulate(
     memory = SecantMemory(opts.secant_pairs)
     edge = float(np.cbrt(np.mean(disc.rest_volume)))
     age = None
+    carried = None  # (loads, x, R(x)) of the last step's end state, reused at the next start
     t = float(t0)
     end = None if duration is None else t0 + float(duration)
     try:
@@ -155,8 +164,10 @@ def simulate(
             if stop is not None and stop.is_set():
                 return
             t1 = t + dt
-            system = EquilibriumSystem(ev, loads_at(t1))
+            loads = loads_at(t1)
+            system = EquilibriumSystem(ev, loads)
             x_start, v_start = x, v
+            evaluated: list = []  # (y, R(y)) of this step's residual evaluations
 
             start_tangent: list = []  # K(x0) once assembled in this step
 
@@ -176,12 +187,23 @@ def simulate(
 
             # a due refresh waits until the step needs an iteration (a settled step needs none)
             due = age is None or bool(opts.refresh_steps and age >= opts.refresh_steps)
-            r_start = system.residual(x_start, 1.0)[0]
+            if carried is not None and carried[0] is loads and carried[1] is x_start:
+                r_start = carried[2]  # same loads: the last step's final R(x) holds
+            else:
+                r_start = system.residual(x_start, 1.0)[0]
 
             def residual(
-                y, system=system, x_start=x_start, v_start=v_start, r_start=r_start, t1=t1
+                y,
+                system=system,
+                x_start=x_start,
+                v_start=v_start,
+                r_start=r_start,
+                t1=t1,
+                evaluated=evaluated,
             ):
                 r, valid, _ = system.residual(y, 1.0)
+                del evaluated[:-3]
+                evaluated.append((y, r))
                 v1 = np.where(free, (y - x_start) / dt, 0.0)
                 g = r + mass * ((v1 - v_start) / dt + alpha * v1)
                 speed = float(np.abs(v1).max())
@@ -246,6 +268,13 @@ def simulate(
             if age is not None:
                 age += 1
             v = np.where(free, (y - x_start) / dt, 0.0)
+            # the line search evaluated R at y (bit for bit the same sum): keep it for the
+            # next step's start if that step has the same loads
+            end_r = r_start if y is x_start else None  # no iteration: y is the start
+            for p, r_p in reversed(evaluated):
+                if end_r is None and np.array_equal(p, y):
+                    end_r = r_p
+            carried = None if end_r is None else (loads, y, end_r)
             x, t = y, t1
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
     finally:
