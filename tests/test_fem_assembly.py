@@ -214,3 +214,24 @@ def test_tangent_with_given_pressures_changes_only_the_geometric_volume_term():
     )
     with pytest.raises(ValueError, match="one value per element"):
         ev.tangent_values(x, pressure=p[:-1])
+
+
+def test_laplacian_matrix_is_the_dirichlet_energy_of_affine_fields():
+    """Σ_e w_e ∫|∇u|² dV for an affine field u = G X (trilinear hexes reproduce it exactly):
+    uᵀ L u = Σ_e w_e V_e |G|²; translations cost nothing; fixed DOFs are decoupled."""
+    model, rng = _model(with_fibres=False, seed=3)
+    disc = model.discretization
+    w = rng.uniform(1.0, 5.0, model.mesh.element_count)
+    L = disc.laplacian_matrix(w)
+    np.testing.assert_allclose((L - L.T).toarray(), 0.0, atol=1e-12 * abs(L).max())
+    G = rng.standard_normal((3, 3))
+    u = (model.mesh.nodes @ G.T).reshape(-1)
+    np.testing.assert_allclose(
+        u @ (L @ u), np.sum(w * disc.rest_volume) * np.sum(G * G), rtol=1e-10
+    )
+    t = np.tile(rng.standard_normal(3), model.mesh.node_count)
+    np.testing.assert_allclose(L @ t, 0.0, atol=1e-10 * abs(L).max())
+    eig = np.linalg.eigvalsh(L.toarray())
+    assert eig.min() > -1e-9 * eig.max()  # positive semi-definite
+    with pytest.raises(ValueError, match="weights"):
+        disc.laplacian_matrix(w[:-1])

@@ -151,3 +151,59 @@ def test_mixed_pressure_newton_reaches_the_displacement_formulations_equilibrium
     np.testing.assert_allclose(mixed.x, plain.x, atol=1e-7 * sag)
     np.testing.assert_allclose(mixed.volume_ratio, plain.volume_ratio, atol=1e-9)
     np.testing.assert_allclose(mixed.volume_ratio, 1.0, atol=0.02)
+
+
+def _contracting_cantilever(sigma_max=5e4):
+    """A cantilever whose every element holds a fully excited fibre tilted from its axis:
+    the active stress (50 C10) makes the tangent at rest indefinite."""
+    mesh = box_mesh((8, 2, 2), (0.04, 0.01, 0.01))
+    mesh = mesh.with_fixed(nodes_on_plane(mesh, 0, 0.0))
+    e = mesh.element_count
+    d = np.tile([1.0, 0.0, 0.3], (e, 1)) / np.hypot(1.0, 0.3)
+    fibres = FibreEntries(
+        element=np.arange(e), direction=d, excitation=np.ones(e), sigma_max=np.full(e, sigma_max)
+    )
+    law = MooneyRivlin(c10=1037.0, c20=486.0)
+    return FEModel.from_mesh(mesh, material=law, fibres=fibres).with_gravity((0.0, 0.0, -9.81))
+
+
+def test_local_stress_shift_reaches_the_diagonal_shifts_equilibrium():
+    """The Newton matrix's shift only steers the iterations: shifting where the element
+    stresses are (default) and along the whole diagonal end at the same equilibrium, from
+    a rest state whose tangent is indefinite."""
+    from sim.fem.assembly import Evaluator
+    from sim.fem.equilibrium import EquilibriumSystem
+
+    model = _contracting_cantilever()
+    K, _ = EquilibriumSystem(Evaluator(model), Loads()).tangent(model.mesh.nodes)
+    free = model.discretization.free_dofs
+    assert np.linalg.eigvalsh(K.toarray()[np.ix_(free, free)]).min() < 0.0
+    local = solve_static(model, options=NewtonOptions(rtol=1e-9))
+    diagonal = solve_static(model, options=NewtonOptions(rtol=1e-9, local_shift=False))
+    assert local.converged and diagonal.converged
+    travel = np.abs(local.x - model.mesh.nodes).max()
+    assert travel > 0.01  # the tip moves more than a centimetre
+    np.testing.assert_allclose(local.x, diagonal.x, atol=1e-7 * travel)
+
+
+def test_shift_falls_back_to_the_diagonal_where_no_stress_explains_the_indefiniteness():
+    """A local shift that cannot make the matrix definite (here: zero) gives way to the
+    diagonal shift, and the direction is still one of descent."""
+    import scipy.sparse as sp
+
+    from sim.fem.linear import SparseFactor
+    from sim.fem.static import NewtonShift
+
+    rng = np.random.default_rng(1)
+    Q, _ = np.linalg.qr(rng.standard_normal((30, 30)))
+    K = sp.csr_matrix(Q @ np.diag(np.linspace(-1.0, 10.0, 30)) @ Q.T)
+    zero = sp.csr_matrix(K.shape)
+    shift = NewtonShift(max_step=0.0, local=lambda: zero)
+    rhs = rng.standard_normal(30)
+    with SparseFactor() as factor:
+        dx = shift.direction(factor, K, True, rhs)
+    assert shift.local is None and shift.tau > 0.0
+    assert dx @ rhs > 0.0  # descent for the energy whose gradient is -rhs
+    np.testing.assert_allclose(
+        (K + shift.tau * sp.diags(np.abs(K.diagonal()))) @ dx, rhs, atol=1e-8
+    )

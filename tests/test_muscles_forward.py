@@ -8,7 +8,7 @@ from sim.fem.equilibrium import EquilibriumSystem
 from sim.fem.linear import SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.material import blemker_stress
-from sim.fem.static import solve_static
+from sim.fem.static import NewtonOptions, solve_static
 from sim.muscles.model import (
     ExcitationError,
     MuscleSolveError,
@@ -189,11 +189,15 @@ def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_sta
         f.factorize(system.tangent(fe.mesh.nodes)[0], definite=True)
     res = simulate_static(model, {"HG": 0.5})
     assert res.static.load_factors == (1.0,)
-    norms = np.array(res.static.residual_norms)
-    assert norms[-1] <= res.static.tolerance
-    # near the solution a Newton step gains more than 100x (the very last step may reuse that
-    # step's factorisation, a quasi-Newton step that gains less)
+    assert res.static.residual_norms[-1] <= res.static.tolerance
+    # with a fresh tangent every iteration (no quasi-Newton reuse of a factorisation), the
+    # last Newton steps converge quadratically: the tangent holds the muscle terms exactly
+    newton = simulate_static(model, {"HG": 0.5}, options=NewtonOptions(reuse_ratio=0.0))
+    norms = np.array(newton.static.residual_norms)
+    assert newton.static.load_factors == (1.0,)
+    assert norms[-1] <= newton.static.tolerance
     assert np.min(norms[-2:] / norms[-3:-1]) < 1e-2, norms
+    np.testing.assert_allclose(newton.x, res.x, atol=1e-3 * MM)
     passive = simulate_static(model, {})
     other = simulate_static(model, {"HG": 0.5}, start=passive.x)
     np.testing.assert_allclose(other.x, res.x, atol=1e-3 * MM)  # Newton tolerance: ~0.4 um

@@ -103,6 +103,27 @@ class Discretization:
         n = self.dof_count
         return sp.csr_matrix((values, self.indices, self.indptr), shape=(n, n), copy=False)
 
+    def laplacian_matrix(self, weights: np.ndarray) -> sp.csr_matrix:
+        """(3N, 3N) Σ_e w_e ∫_e ∇N_a·∇N_b dV ⊗ I₃ on this pattern (reference gradients), with
+        zero rows and columns on fixed DOFs: the stiffness of a unit isotropic stress per
+        element, scaled by ``weights`` (E,) Pa. It bounds the geometric stiffness of a stress
+        of magnitude w_e (see :class:`sim.fem.static.NewtonShift`)."""
+        w = np.asarray(weights, dtype=float)
+        if w.shape != self.rest_volume.shape:
+            raise ValueError(f"weights must be ({len(self.rest_volume)},), got {w.shape}")
+        with self._lock:
+            if not hasattr(self, "_laplacian"):
+                lap = np.einsum("eq,eqai,eqbi->eab", self.wdv, self.grads, self.grads)
+                i = np.arange(3)
+                pos = self.base[:, :, :, None] + self.stride[:, :, None, None] * i + i
+                self._laplacian = (lap.reshape(len(lap), 64), pos.reshape(len(lap), 192))
+            lap, pos = self._laplacian
+        values = np.bincount(
+            pos.ravel(), weights=np.repeat(w[:, None] * lap, 3, axis=1).ravel(), minlength=self.nnz
+        )
+        values[self._bc_zero] = 0.0
+        return self.matrix(values)
+
     def apply_dirichlet(self, values: np.ndarray) -> np.ndarray:
         """Values (nnz,) with the rows and columns of fixed DOFs replaced by identity ones."""
         out = values.copy()

@@ -82,5 +82,21 @@ class EquilibriumSystem:
         dK = self._free_diag @ sp.csr_matrix(dK) @ self._free_diag
         return (K - dK).tocsr(), is_symmetric(dK)
 
+    def stress_shift(self, pressure: np.ndarray, lam: float = 1.0) -> sp.csr_matrix:
+        """The Newton matrix's local shift (:class:`sim.fem.static.NewtonShift`): the
+        element Laplacian (:meth:`sim.fem.assembly.Discretization.laplacian_matrix`) weighted
+        by each element's stress scale |p_e| + λ Σ u σmax (its pressure plus the largest
+        active stress of its fibres), Pa. Where the tangent loses definiteness (the
+        geometric stiffness of these stresses and the descending limb of the active
+        force-length curve), its negative curvature is of this size."""
+        weights = np.abs(np.asarray(pressure, dtype=float))
+        fib = self.model.fibre_entries
+        if len(fib):
+            u = fib.excitation if self.loads.excitation is None else self.loads.excitation
+            weights = weights + lam * np.bincount(
+                fib.element, weights=np.asarray(u) * fib.sigma_max, minlength=len(weights)
+            )
+        return self.disc.laplacian_matrix(weights)
+
     def norm(self, r: np.ndarray) -> float:
         return force_norm(r)

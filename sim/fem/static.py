@@ -130,7 +130,9 @@ class NewtonOptions:
     (a fresh tangent is taken as soon as a reused one makes poor progress);
     ``secant_pairs``: L-BFGS pairs that correct a reused factorisation (0: chord steps);
     ``mixed``: iterate the element pressures alongside the positions (see :func:`newton`;
-    False: the tangent's pressure is sκ(θ-1) at each iterate).
+    False: the tangent's pressure is sκ(θ-1) at each iterate); ``local_shift``: shift an
+    indefinite Newton matrix where the element stresses are (:class:`NewtonShift`; mixed
+    Newton only), not along the whole diagonal.
     """
 
     rtol: float = 1e-6
@@ -141,6 +143,7 @@ class NewtonOptions:
     reuse_ratio: float = 0.6
     secant_pairs: int = 8
     mixed: bool = True
+    local_shift: bool = True
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -188,39 +191,71 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
 
 
 class NewtonShift:
-    """The Levenberg-Marquardt shift of the Newton matrix, K + τ D with D = |diag K|.
+    """The Levenberg-Marquardt shift of the Newton matrix, K + τ D.
 
-    Far from equilibrium a muscle-loaded tangent is often indefinite (active fibre stress
-    well above the passive shear stiffness: transverse modes with negative stiffness). The
-    plain Newton step of an indefinite tangent may head for a saddle tens of centimetres
-    away, and the line search then crawls (step lengths of a few per cent). So a symmetric
-    tangent is factorised by Cholesky first (a cheap test of definiteness: a failing one
-    stops early). When that fails, the plain Newton step (Bunch-Kaufman LDLᵀ) is kept if no
-    node moves further than ``max_step`` (often so after a first large step under gravity);
-    otherwise the tangent is shifted by τ D, τ growing tenfold from ``TAU_MIN`` until
-    Cholesky succeeds: a descent direction of a convex model of the energy, with the step
-    shortest along the soft modes. τ shrinks tenfold after each full step (back to the last
-    definite shift if that was too far) and is dropped below ``TAU_MIN``: near equilibrium (a
-    stable minimum, so K is positive definite) the iterations are plain Newton again and
-    converge quadratically.
+    Far from equilibrium a muscle-loaded tangent is often indefinite: the active fibre
+    stress (tens of kPa at 50 %) and the pressure that balances it are far above the
+    passive shear stiffness (C10 = 1 kPa), so their geometric stiffness, and the
+    descending limb of the active force-length curve (λopt = 1: every stretched active
+    fibre), give modes with negative stiffness. The plain Newton step of an indefinite
+    tangent may head for a saddle tens of centimetres away, and the line search then
+    crawls. So a symmetric tangent is factorised by Cholesky first (a cheap test of
+    definiteness: a failing one stops early). When that fails, the plain Newton step
+    (Bunch-Kaufman LDLᵀ) is kept if no node moves further than ``max_step``; otherwise the
+    tangent is shifted, τ growing tenfold until Cholesky succeeds: a descent direction of a
+    convex model of the energy. τ shrinks tenfold after each full step (back to the last
+    definite shift if that was too far) and is dropped below its smallest value: near
+    equilibrium (a stable minimum, so K is positive definite) the iterations are plain
+    Newton again and converge quadratically.
+
+    D is, first, the local stress shift ``local()`` when one is given
+    (:meth:`sim.fem.equilibrium.EquilibriumSystem.stress_shift`: each element's Laplacian
+    ∫∇N_a·∇N_b dV ⊗ I weighted by its pressure and active stress), from τ = ``TAU_LOCAL``:
+    it stiffens only the elements whose stresses make the tangent indefinite, at the scale
+    of their negative curvature, so τ ~ 1 suffices and the rest of the tongue keeps its
+    true stiffness. If τ D_local cannot make the matrix definite by ``TAU_LOCAL_MAX``
+    (negative stiffness where no element stress is, e.g. under concentrated point forces),
+    the shift falls back to D = |diag K| from ``TAU_MIN`` for the rest of the solve. Two
+    rules keep the shift from costing a failed factorisation every iteration: a relaxation
+    stays above twice the last failed τ (a fading memory, :meth:`relax`), and a definite
+    matrix whose step the line search cut below a tenth is shifted more (:meth:`stiffen`).
+
+    Measured at 16 mm^3 from rest with one group at 50 % (factorisations attempted, diagonal
+    shift → local shift; same equilibria to 1 µm): GGP 20 → 11, GGA 19 → 16, GGM 18 → 12,
+    HG 39 → 13, TRANS 18 → 8, VERT 18 → 16, IL 30 → 17, SL 33 → 16, MH 15 → 17,
+    GH 20 → 15, STY 107 → 95; 230 → 141 over the ten element-muscle groups.
     """
 
     TAU_MIN = 1e-4
     TAU_MAX = 10.0
+    TAU_LOCAL = 0.3
+    TAU_LOCAL_MAX = 30.0
 
-    def __init__(self, max_step: float) -> None:
+    def __init__(self, max_step: float, local=None) -> None:
         self.max_step = max_step
+        self.local = local  # callable -> the local shift matrix (CSR), or None
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
+        self.bad: float | None = None  # the largest τ that failed lately (fading)
 
     @classmethod
-    def for_mesh(cls, mesh) -> NewtonShift:
+    def for_mesh(cls, mesh, local=None) -> NewtonShift:
         """With ``max_step`` a tenth of the diagonal of the mesh's bounding box."""
-        return cls(max_step=0.1 * float(np.linalg.norm(np.ptp(mesh.nodes, axis=0))))
+        return cls(max_step=0.1 * float(np.linalg.norm(np.ptp(mesh.nodes, axis=0))), local=local)
 
-    def matrix(self, K):
+    @property
+    def floor(self) -> float:
+        return self.TAU_LOCAL if self.local is not None else self.TAU_MIN
+
+    @property
+    def ceiling(self) -> float:
+        return self.TAU_LOCAL_MAX if self.local is not None else self.TAU_MAX
+
+    def matrix(self, K, D_local=None):
         if self.tau == 0.0:
             return K
+        if D_local is not None:
+            return K + self.tau * D_local
         return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
 
     def direction(
@@ -240,16 +275,24 @@ class NewtonShift:
                 dx = factor.solve(rhs, rtol=rtol)
                 if np.abs(dx).max() <= self.max_step:
                     return dx
-                self.tau = self.TAU_MIN
+                self.tau = self.floor
+        D_local = None
         while True:
+            if self.local is not None and D_local is None:
+                D_local = self.local()
             try:
-                factor.factorize(self.matrix(K), symmetric=True, definite=True)
+                factor.factorize(self.matrix(K, D_local), symmetric=True, definite=True)
                 self.good = self.tau
                 return factor.solve(rhs, rtol=rtol)
             except NotPositiveDefiniteError:
-                if self.tau >= self.TAU_MAX:
-                    break
-                if self.good is not None and self.tau < self.good:
+                self.bad = max(self.bad or 0.0, self.tau)
+                if self.tau >= self.ceiling:
+                    if self.local is None:
+                        break
+                    # the stresses do not explain the negative stiffness: diagonal shift
+                    self.local, D_local = None, None
+                    self.tau, self.good, self.bad = self.TAU_MIN, None, None
+                elif self.good is not None and self.tau < 0.99 * self.good:
                     self.tau = self.good  # relaxed too far: back to the last definite shift
                 else:
                     self.tau = 10.0 * self.tau
@@ -257,8 +300,29 @@ class NewtonShift:
         factor.factorize(K, symmetric=True, definite=False)
         return factor.solve(rhs, rtol=rtol)
 
+    def stiffen(self) -> None:
+        """After a shifted direction whose line search kept less than a tenth of it: the
+        matrix was definite but the step went far along a soft mode, so shift ten times
+        more; past the local shift's ceiling, shift along the diagonal instead (the soft
+        mode lies where no element stress is)."""
+        if self.tau < self.ceiling:
+            self.tau = min(10.0 * self.tau, self.ceiling)
+        elif self.local is not None:
+            self.local = None
+            self.tau, self.good, self.bad = self.TAU_MIN, None, None
+
     def relax(self) -> None:
-        self.tau = 0.1 * self.tau if self.tau > self.TAU_MIN else 0.0
+        """After a full step: τ/10, but not within twice a τ that failed lately (the memory
+        halves with each relaxation), so a shift that keeps failing one decade lower is
+        probed closer instead of costing a failed factorisation every iteration."""
+        new = 0.1 * self.tau
+        if self.bad is not None:
+            new = max(new, 2.0 * self.bad)
+            self.bad *= 0.5
+        if new >= self.tau:
+            return
+        last = self.floor * (0.1 if self.local is not None else 1.0)
+        self.tau = new if new > 1.01 * last else 0.0
 
 
 def newton(system, x, lam, tol, factor, opts, norms):
@@ -301,7 +365,10 @@ def newton(system, x, lam, tol, factor, opts, norms):
     pressure = skappa * (theta - 1.0)
     rn = system.norm(r)
     norms.append(rn)
-    shift = NewtonShift.for_mesh(system.model.mesh)
+    local = opts.local_shift and opts.mixed  # the shift weighs the iterated pressures
+    shift = NewtonShift.for_mesh(
+        system.model.mesh, local=(lambda: system.stress_shift(pressure, lam)) if local else None
+    )
     memory = SecantMemory(opts.secant_pairs)
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
@@ -337,9 +404,11 @@ def newton(system, x, lam, tol, factor, opts, norms):
         factor.reusable = (
             alpha == 1.0 and rn_new <= opts.reuse_ratio * rn and it < opts.max_iterations // 2
         )
-        if alpha == 1.0 and shift.tau > 0.0:
+        if alpha >= 1.0 and shift.tau > 0.0:  # a full (or extended) step: trust it more
             shift.relax()
             factor.reusable = False  # the next Newton matrix has a smaller shift
+        elif fresh and alpha < 0.1 and shift.tau > 0.0:  # the shifted model was far off
+            shift.stiffen()
         memory.add(alpha * dx, r_new - r)
         x, r, rn = x + alpha * dx, r_new, rn_new
         norms.append(rn)
