@@ -24,8 +24,9 @@ iteration). Between factorisations the steps are quasi-Newton: L-BFGS correction
 held matrix from the accepted steps' secant pairs (:mod:`sim.fem.secant`; G is the
 gradient of an incremental potential, so its Jacobian is symmetric). Each step's iterations
 start from the constant-velocity predictor x0 + dt v0 when its residual is below that of
-x0 itself. The Newton matrix only steers the iterations: the physics is the same
-whichever matrix is used.
+x0 itself; with constant loads its start residual R(x0) is the last step's final one, which
+that step's line search already evaluated. The Newton matrix only steers the iterations: the
+physics is the same whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
 ``threading.Event`` passed as ``stop``.
