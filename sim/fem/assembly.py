@@ -66,6 +66,7 @@ class Discretization:
         self._bc_zero = ~(self.free_dofs[rows] & self.free_dofs[self.indices])
         self._bc_diag = np.flatnonzero(self._bc_zero & (rows == self.indices))
         self._device_arrays: dict[str, kernels.HexArrays] = {}
+        self._laplacian: tuple[np.ndarray, np.ndarray] | None = None  # built on first use
         self._lock = threading.Lock()
 
     def _build_pattern(self, hexes: np.ndarray, n: int) -> None:
@@ -112,7 +113,7 @@ class Discretization:
         if w.shape != self.rest_volume.shape:
             raise ValueError(f"weights must be ({len(self.rest_volume)},), got {w.shape}")
         with self._lock:
-            if not hasattr(self, "_laplacian"):
+            if self._laplacian is None:
                 lap = np.einsum("eq,eqai,eqbi->eab", self.wdv, self.grads, self.grads)
                 i = np.arange(3)
                 pos = self.base[:, :, :, None] + self.stride[:, :, None, None] * i + i

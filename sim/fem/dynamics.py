@@ -47,7 +47,7 @@ from sim.fem.linear import SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
 from sim.fem.secant import SecantMemory
-from sim.fem.static import line_search
+from sim.fem.static import LineMemo, line_search
 
 
 class DynamicSolveError(RuntimeError):
@@ -168,7 +168,7 @@ def simulate(
             loads = loads_at(t1)
             system = EquilibriumSystem(ev, loads)
             x_start, v_start = x, v
-            evaluated: list = []  # (y, R(y)) of this step's residual evaluations
+            evaluated = LineMemo()  # R(y) of this step's last residual evaluations
 
             start_tangent: list = []  # K(x0) once assembled in this step
 
@@ -203,8 +203,7 @@ def simulate(
                 evaluated=evaluated,
             ):
                 r, valid, _ = system.residual(y, 1.0)
-                del evaluated[:-3]
-                evaluated.append((y, r))
+                evaluated.add(y, r)
                 v1 = np.where(free, (y - x_start) / dt, 0.0)
                 g = r + mass * ((v1 - v_start) / dt + alpha * v1)
                 speed = float(np.abs(v1).max())
@@ -271,10 +270,7 @@ def simulate(
             v = np.where(free, (y - x_start) / dt, 0.0)
             # the line search evaluated R at y (bit for bit the same sum): keep it for the
             # next step's start if that step has the same loads
-            end_r = r_start if y is x_start else None  # no iteration: y is the start
-            for p, r_p in reversed(evaluated):
-                if end_r is None and np.array_equal(p, y):
-                    end_r = r_p
+            end_r = r_start if y is x_start else evaluated.get(y)  # no iteration: the start
             carried = None if end_r is None else (loads, y, end_r)
             x, t = y, t1
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)

@@ -190,6 +190,27 @@ def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
     return best[:3]
 
 
+class LineMemo:
+    """The last few (position, value) pairs of a line search's residual evaluations, so that
+    the caller can take a value (θ, or the static residual) at the point it accepted,
+    x + α dx, without evaluating it again: the line search forms that point by the same sum,
+    so it is equal bit for bit."""
+
+    def __init__(self, keep: int = 4) -> None:
+        self.keep = keep
+        self._items: list = []
+
+    def add(self, y: np.ndarray, value) -> None:
+        self._items = [*self._items[1 - self.keep :], (y, value)]
+
+    def get(self, y: np.ndarray):
+        """The value remembered for positions equal to ``y``, or None."""
+        for p, value in reversed(self._items):
+            if p is y or np.array_equal(p, y):
+                return value
+        return None
+
+
 class NewtonShift:
     """The Levenberg-Marquardt shift of the Newton matrix, K + τ D.
 
@@ -294,9 +315,8 @@ class NewtonShift:
                 if self.tau >= self.ceiling:
                     if self.local is None:
                         break
-                    # the stresses do not explain the negative stiffness: diagonal shift
-                    self.local, D_local = None, None
-                    self.tau, self.good, self.bad = self.TAU_MIN, None, None
+                    self._use_diagonal()  # the stresses do not explain the negative stiffness
+                    D_local = None
                 elif self.good is not None and self.tau < 0.99 * self.good:
                     self.tau = self.good  # relaxed too far: back to the last definite shift
                 else:
@@ -313,8 +333,12 @@ class NewtonShift:
         if self.tau < self.ceiling:
             self.tau = min(10.0 * self.tau, self.ceiling)
         elif self.local is not None:
-            self.local = None
-            self.tau, self.good, self.bad = self.TAU_MIN, None, None
+            self._use_diagonal()
+
+    def _use_diagonal(self) -> None:
+        """Shift along |diag K| from ``TAU_MIN`` for the rest of the solve."""
+        self.local = None
+        self.tau, self.good, self.bad = self.TAU_MIN, None, None
 
     def relax(self) -> None:
         """After a full step: τ/10, but not within twice a τ that failed lately (the memory
@@ -360,8 +384,12 @@ def newton(system, x, lam, tol, factor, opts, norms):
     factorisation, and it failed on half of the iterations, so it was left out.)
     """
 
+    thetas = LineMemo()
+
     def residual(y):
-        return system.residual(y, lam)[:2]
+        r, valid, th = system.residual(y, lam)
+        thetas.add(y, th)
+        return r, valid
 
     r, valid, theta = system.residual(x, lam)
     if not valid:
@@ -402,7 +430,9 @@ def newton(system, x, lam, tol, factor, opts, norms):
             theta, rate = system.ev.volume_rate(x, dx)
             pressure = skappa * (theta + rate - 1.0)
         elif opts.mixed:  # a cut step: the nonlinearity matters, take the actual pressure
-            theta = system.ev.volume_rate(x + alpha * dx, np.zeros_like(dx))[0]
+            theta = thetas.get(x + alpha * dx)  # the line search's, at the point it kept
+            if theta is None:
+                theta = system.ev.volume_rate(x + alpha * dx, np.zeros_like(dx))[0]
             pressure = skappa * (theta - 1.0)
         # chord steps while they pay; true Newton directions (quadratic convergence) past half
         # the budget
