@@ -85,7 +85,7 @@ def test_suture_streams_frames(planned):
     assert stages[0] == "pull" and set(stages) <= {"pull", "settle"}
     assert stages == sorted(stages)  # every pull frame before every settle frame
     progress = [f["progress"] for f in frames]
-    assert progress == sorted(progress) and 0 < progress[0] and progress[-1] <= 1
+    assert progress == sorted(progress) and progress[0] == 0 and progress[-1] <= 1
     # the walls come together: the points end nearer their targets than they started
     pulls = [f for f in frames if f["stage"] == "pull"]
     assert pulls[-1]["max_target_distance_mm"] < pulls[0]["max_target_distance_mm"]

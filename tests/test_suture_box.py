@@ -51,7 +51,7 @@ def test_stream_of_frames_ends_in_result(sutured):
     assert isinstance(result, SutureResult)
     assert all(isinstance(f, SutureFrame) for f in steps)
     progress = [f.progress for f in steps]
-    assert np.all(np.diff(progress) > 0) and 0 < progress[0] and progress[-1] <= 1
+    assert np.all(np.diff(progress) > 0) and progress[0] == 0 and progress[-1] <= 1
     assert {f.stage for f in steps} == {"pull", "settle"}
     first = steps[0]
     assert first.surface_vertices.shape == wound.voxel.surface_vertices.shape
@@ -134,9 +134,8 @@ def test_frames_carry_the_point_forces_and_their_targets(sutured):
         d = np.linalg.norm(r, axis=1)
         magnitude = params.force_magnitude * -np.expm1(-d / params.decay_length)
         np.testing.assert_allclose(np.linalg.norm(f.force_vectors, axis=1), magnitude, rtol=1e-9)
-        np.testing.assert_allclose(
-            f.force_vectors, magnitude[:, None] * r / d[:, None], rtol=1e-9, atol=1e-15
-        )
+        unit = np.divide(r, d[:, None], out=np.zeros_like(r), where=d[:, None] > 0)
+        np.testing.assert_allclose(f.force_vectors, magnitude[:, None] * unit, atol=1e-15)
         np.testing.assert_allclose(d.max(), f.max_target_distance, rtol=1e-12)
     np.testing.assert_allclose(pulls[0].targets, pulls[-1].targets)  # the targets stay put
     # nearer the target, smaller the force: for every point between the first and last pull

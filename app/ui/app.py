@@ -634,9 +634,12 @@ class TabView:
         force = ""
         if len(forces):
             force = f" · largest force {np.linalg.norm(forces, axis=1).max():.3f} N"
+        if frame["stage"] == "pull":  # pull step 0 is the rest state, before the forces act
+            where = f"pulling · step {frame['step']}" if frame["step"] else "pulling · at rest"
+        else:
+            where = f"settling · step {frame['step'] + 1}"
         self.panel.outcome_info.content = (
-            f"Suturing · {'pulling' if frame['stage'] == 'pull' else 'settling'} · step "
-            f"{frame['step'] + 1} · farthest point {frame['max_target_distance_mm']:.2f} mm "
+            f"Suturing · {where} · farthest point {frame['max_target_distance_mm']:.2f} mm "
             f"from its target{force}"
         )
 

@@ -185,6 +185,12 @@ class WallContact:
         phi = np.bincount(row, weights=w * signed, minlength=len(samples)) / W
         return samples, phi, np.minimum(1.0, W), (row, b, w / W[row])
 
+    def touching(self, x: np.ndarray) -> bool:
+        """Whether any sample is within ``thickness`` of the other wall at ``x`` (the walls
+        touch: the penalty is past its smoothed onset)."""
+        _, phi, _, _ = self.gaps(x)
+        return bool(np.any(phi <= self.thickness))
+
     def _active(self, x: np.ndarray):
         """The samples in contact at ``x`` and what their force needs, or None: (P, index in
         the active samples of each neighbour pair (Q,), neighbour b (Q,), normalised weight

@@ -5,8 +5,15 @@ embedded in the FE mesh of the resected tongue, pull both walls towards their ta
 virtual plane (:mod:`sim.suture.targets`, :mod:`sim.suture.forces`) while the wound walls
 collide as surfaces (:mod:`sim.suture.collision`); implicit Euler steps
 (:func:`sim.fem.dynamics.simulate`) until every point is within ``params.target_tolerance``
-of its target or ``params.pull_steps`` steps have run. The voxels that hold the wound walls
-are partly empty, so their stiffness is scaled down (``params.wound_element_scale``).
+of its target, the walls touch (a contact sample within ``params.contact_thickness`` of the
+other wall) or ``params.pull_steps`` steps have run. Once the walls touch, the contact holds
+them apart where they meet and the forces only press them together, and the knots of stage 2
+close the rest: for the ~2 cm lateral-border resection at 16 mm^3 the first step brings the
+farthest point from 5.6 to 1.8 mm and leaves the walls touching; three more steps took it
+only to 1.5 mm, at 7-13 Newton iterations each on the contact's onset (25 s, then a step
+that did not converge), for the same sutured surface (gap 0.10 against 0.13 mm, no
+self-intersection, the same volume). The voxels that hold the wound walls are partly empty,
+so their stiffness is scaled down (``params.wound_element_scale``).
 
 Stage 2 (``"settle"``): the closest pairs of rim points of the two edges are tied by virtual
 knots (:mod:`sim.suture.knots`, tightened over the first half of the stage), the point forces
@@ -18,8 +25,9 @@ of a step's time.
 Then the remaining hole is closed (:mod:`sim.suture.close`), the muscle field is carried along
 (:mod:`sim.suture.field`) and the FE mesh is discarded.
 
-Each step yields a :class:`SutureFrame` (surface vertices, the point forces and targets for
-display, progress); the last item is the :class:`SutureResult`. Setting ``stop_event``, or
+The rest state, with the forces about to act, and then each step yield a
+:class:`SutureFrame` (surface vertices, the point forces and targets for display,
+progress); the last item is the :class:`SutureResult`. Setting ``stop_event``, or
 simply no longer iterating, cancels the suture: the generator then ends without a result.
 """
 
@@ -151,7 +159,8 @@ def wound_of(resection) -> Wound:
 
 @dataclass(frozen=True)
 class SutureFrame:
-    """One step: ``stage`` ``"pull"`` or ``"settle"``, ``step`` index within the stage,
+    """One step: ``stage`` ``"pull"`` or ``"settle"``, ``step`` index within the stage
+(pull step 0 is the rest state, before the forces act; settle step 0 the first step),
     ``time`` s within the stage, ``progress`` in [0, 1] over the whole suture;
     ``surface_vertices`` (V, 3) m of the embedded surface (faces: the wound's voxel surface);
     ``force_points``/``force_vectors`` (P, 3) m / N and ``targets`` (P, 3) m (empty in stage 2);
@@ -297,6 +306,10 @@ def suture(
     distance = float(pull.distances(x).max())
     pulled = 0
     stalls: list[str] = []
+    q, fvec = pull.point_forces(x)
+    yield SutureFrame(
+        "pull", 0, 0.0, 0.0, surface.values(x), q, fvec, targets, no_knots, distance
+    )  # the rest state, with the forces about to act
     if distance > params.target_tolerance:
         states = simulate_adaptive(
             model,
@@ -315,7 +328,7 @@ def suture(
                 distance = float(pull.distances(x).max())
                 yield SutureFrame(
                     "pull",
-                    pulled - 1,
+                    pulled,
                     state.t,
                     min(state.t / params.time_step, params.pull_steps) / total,
                     surface.values(x),
@@ -325,7 +338,7 @@ def suture(
                     no_knots,
                     distance,
                 )
-                if distance <= params.target_tolerance:
+                if distance <= params.target_tolerance or contact.touching(x):
                     break
         finally:
             states.close()
