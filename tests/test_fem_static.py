@@ -57,6 +57,32 @@ def _tip_deflection(model, res):
     return float(np.mean(res.x[end, 2] - model.mesh.nodes[end, 2]))
 
 
+def test_transposed_tangent_solve_is_the_adjoint_of_a_non_symmetric_tangent():
+    """With a non-symmetric load tangent (a linear force f = -C (x - X): springs to the rest
+    positions plus a skew coupling), ``solve(·, transpose=True)`` applies K^-T:
+    a·K^-1 b = (K^-T a)·b."""
+    import scipy.sparse as sp
+
+    model = _cantilever((4, 1, 1))
+    n = 3 * model.mesh.node_count
+    rest = model.mesh.nodes.reshape(-1)
+    R = sp.random(n, n, density=0.01, random_state=1, format="csr")
+    C = 20.0 * (sp.identity(n, format="csr") + 0.5 * (R - R.T))  # springs plus a skew part
+
+    class Coupled:
+        def forces(self, x):
+            return (-(C @ (x.reshape(-1) - rest))).reshape(-1, 3), -C
+
+    res = solve_static(model, Loads(forces=(Coupled(),)))
+    rng = np.random.default_rng(2)
+    a, b = rng.standard_normal((2, n))
+    forward = res.solve_tangent(b)
+    adjoint = res.solve_tangent(a, transpose=True)
+    assert res.tangent._symmetric is False
+    np.testing.assert_allclose(a @ forward, adjoint @ b, rtol=1e-8)
+    assert not np.allclose(adjoint, res.solve_tangent(a))  # K^-T differs from K^-1 here
+
+
 def test_volume_is_kept_as_bulk_modulus_grows_without_locking():
     base = _cantilever((8, 2, 2), law=MooneyRivlin(c10=1037.0 * 5, c20=486.0 * 5))
     soft = solve_static(base)
@@ -115,8 +141,14 @@ def test_sensitivity_to_excitation_matches_finite_differences():
     np.testing.assert_allclose(
         kept.solve_tangent(G.toarray()), dx, rtol=1e-7, atol=1e-9 * np.abs(dx).max()
     )
-    assert kept.tangent._factor is None  # refinement was enough: nothing factorised anew
+    assert not kept.tangent._factors  # refinement was enough: nothing factorised anew
     kept.tangent.release()
+    # the adjoint gives the same sensitivities of a few outputs y = E x: (K^-T E^T)^T G
+    rows = np.random.default_rng(0).standard_normal((2, dx.shape[0]))
+    adjoint = res.solve_tangent(rows.T, transpose=True)
+    np.testing.assert_allclose(
+        adjoint.T @ G.toarray(), rows @ dx, rtol=1e-7, atol=1e-9 * np.abs(rows @ dx).max()
+    )
     h = 1e-4
     for k in (0, 3):
         u = fib.excitation.copy()

@@ -45,7 +45,9 @@ class TangentSolver:
 
     For a parameter p that changes the applied force by g = ∂f/∂p ((3N,) or (N, 3)),
     dx/dp = ``solve(g)``; e.g. fibre excitations: g = column k of
-    :func:`sim.fem.assembly.fibre_force_matrix`. Rows of fixed DOFs are zero. Thread-safe.
+    :func:`sim.fem.assembly.fibre_force_matrix`. Rows of fixed DOFs are zero. For a few
+    outputs y = E x of many parameters, the adjoint is cheaper: dy/dp = (K^-T E^T)^T g with
+    ``solve(E^T, transpose=True)`` (K^-T = K^-1 when K is symmetric). Thread-safe.
     ``nearby``: a factorisation of a matrix near K (Newton's last), used for the first solve
     by iterative refinement against K; if that converges slowly, K is factorised.
     """
@@ -55,12 +57,14 @@ class TangentSolver:
     ) -> None:
         self._system = system
         self._x = x
-        self._factor: SparseFactor | None = None
+        self._factors: dict[bool, SparseFactor] = {}  # by transposed (never for symmetric K)
+        self._symmetric: bool | None = None
         self._nearby = nearby  # Newton's last factorisation, of a tangent near K(x)
         self._lock = threading.Lock()
 
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """K^-1 rhs for rhs (3N,), (3N, k) or (N, 3); the result has the shape of rhs."""
+    def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
+        """K^-1 rhs (``transpose``: K^-T rhs) for rhs (3N,), (3N, k) or (N, 3); the result
+        has the shape of rhs."""
         rhs = np.asarray(rhs, dtype=float)
         n = self._system.disc.dof_count
         if rhs.size % n or not (rhs.shape[0] == n or rhs.shape == (n // 3, 3)):
@@ -70,28 +74,35 @@ class TangentSolver:
         flat = np.where(free[:, None], flat, 0.0)
         with self._lock:
             out = None
-            if self._factor is None:
+            key = bool(transpose) and self._symmetric is not True
+            if key not in self._factors:
                 K, sym = self._system.tangent(self._x, 1.0)
-                if self._nearby is not None:  # refine against K with Newton's factorisation
-                    out = self._nearby.solve_nearby(K, flat, rtol=self._nearby.refine_rtol)
-                    self._nearby.release()
-                    self._nearby = None
-                if out is None:
-                    factor = SparseFactor(symmetric=sym)
-                    factor.factorize(K)
-                    self._factor = factor
+                self._symmetric = bool(sym)
+                key = bool(transpose) and not sym
+                if key:
+                    K = K.T.tocsr()
+                if key not in self._factors:
+                    if self._nearby is not None and not key:  # refine against K with Newton's
+                        out = self._nearby.solve_nearby(K, flat, rtol=self._nearby.refine_rtol)
+                        self._nearby.release()
+                        self._nearby = None
+                    if out is None:
+                        factor = SparseFactor(symmetric=sym)
+                        factor.factorize(K)
+                        self._factors[key] = factor
             if out is None:
-                out = self._factor.solve(flat)
+                out = self._factors[key].solve(flat)
         out[~free] = 0.0
         return out.reshape(rhs.shape)
 
     def release(self) -> None:
         """Free the factorisations held (solves after this factorise again)."""
         with self._lock:
-            for f in (self._factor, self._nearby):
+            for f in (*self._factors.values(), self._nearby):
                 if f is not None:
                     f.release()
-            self._factor = self._nearby = None
+            self._factors.clear()
+            self._nearby = None
 
 
 @dataclass(frozen=True)
@@ -114,9 +125,9 @@ class StaticResult:
     factorizations: int = 0
     assemblies: int = 0
 
-    def solve_tangent(self, rhs: np.ndarray) -> np.ndarray:
-        """K^-1 rhs with K the tangent at ``x``: see :class:`TangentSolver`."""
-        return self.tangent.solve(rhs)
+    def solve_tangent(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
+        """K^-1 rhs (or K^-T rhs) with K the tangent at ``x``: see :class:`TangentSolver`."""
+        return self.tangent.solve(rhs, transpose)
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,10 @@ excitation of bundle b adds, made of three parts, each exact:
   f_int(x; s + 9 m_b) - f_int(x; s) per unit u_b (m_b: the elements of bundle b whose summed
   excitation is below 1); two force evaluations per bundle, no finite-difference error.
 
-All columns go through one multi-right-hand-side solve with the tangent at the solution, and
-the tracked points' rows are taken: H = E K^-1 G C. The next forward solve starts from the
+The tracked points are few (one tip, or two lateral points) and the controls many (21
+bundles), so H = E K^-1 G C is formed by the adjoint: one solve with the tangent at the
+solution for the 3P columns of E^T (K is symmetric; K^-T otherwise), then H = (K^-T E^T)^T G C.
+At 16 mm^3 that is 3 right-hand sides instead of 21 per forward solve. The next forward solve starts from the
 last equilibrium. (Starting it from the linear prediction x + (dx/da) (a_new - a) was tried
 and is worse: activation stiffening makes the response far from linear at small
 excitations, and a poor prediction can leave Newton failing where the last equilibrium
@@ -186,12 +188,25 @@ class TongueTracking:
         x = result.x
         u = self.bundle_excitation(a)
         G = self.force_per_excitation(x, u) @ self._C  # (3N, m)
-        dxda = result.static.solve_tangent(G).reshape(-1, 3, len(self.controls))
+        E = self._tracking_rows()  # (3P, 3N): y = E x
+        adjoint = result.static.solve_tangent(E.T.toarray(), transpose=True)  # (3N, 3P)
         result.static.tangent.release()
+        sens = (adjoint.T @ G).reshape(len(self.points), 3, len(self.controls))
+        return Response(self.tracked(x), sens, TrackingState(a, x))
+
+    def _tracking_rows(self):
+        """(3P, 3N) sparse E with the tracked points' coordinates y = E x (DOF 3n + d)."""
+        import scipy.sparse as sp
+
         weights = self.points.weights  # (P, 8)
         nodes = self.points.node_indices(self.model.mesh.hexes)  # (P, 8)
-        sens = np.einsum("pk,pkdm->pdm", weights, dxda[nodes])
-        return Response(self.tracked(x), sens, TrackingState(a, x))
+        p, k = weights.shape
+        d = np.arange(3)
+        rows = np.broadcast_to((3 * np.arange(p))[:, None, None] + d, (p, k, 3))
+        cols = 3 * nodes[:, :, None] + d
+        vals = np.broadcast_to(weights[:, :, None], (p, k, 3))
+        n = 3 * self.model.mesh.node_count
+        return sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * p, n))
 
 
 def default_controls(model) -> tuple[str, ...]:
