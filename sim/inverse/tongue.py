@@ -20,11 +20,12 @@ excitation of bundle b adds, made of three parts, each exact:
 The tracked points are few (one tip, or two lateral points) and the controls many (21
 bundles), so H = E K^-1 G C is formed by the adjoint: one solve with the tangent at the
 solution for the 3P columns of E^T (K is symmetric; K^-T otherwise), then H = (K^-T E^T)^T G C.
-At 16 mm^3 that is 3 right-hand sides instead of 21 per forward solve. The next forward solve starts from the
-last equilibrium. (Starting it from the linear prediction x + (dx/da) (a_new - a) was tried
-and is worse: activation stiffening makes the response far from linear at small
-excitations, and a poor prediction can leave Newton failing where the last equilibrium
-converges.)
+At 16 mm^3 that is 3 right-hand sides instead of 21 per forward solve.
+
+The next forward solve starts from the last equilibrium. (Starting it from the linear
+prediction x + (dx/da) (a_new - a) was tried and is worse: activation stiffening makes the
+response far from linear at small excitations, and a poor prediction can leave Newton
+failing where the last equilibrium converges.)
 """
 
 from __future__ import annotations
