@@ -411,8 +411,10 @@ def run_maneuvers(
     t1 = time.perf_counter()
     travel = [TipTravel.of(p, PREOP, p.rest_tip, p.tip, p.iterations) for p in patterns]
     done = 3 * n_inv
-    # warm starts: the variant without fibrosis from the pre-op solutions carried over to the
-    # post-op mesh, each fibrosis variant from the same extent's next softer variant
+    # warm starts: the variant without fibrosis from its own rest state plus the pre-op
+    # solutions' displacements from the pre-op rest state, carried over to the post-op mesh
+    # (the rest states differ: the post-op tongue sags differently); each fibrosis variant
+    # from the same extent's next softer variant
     solved: dict[FibrosisVariant, tuple] = {}
     for v in sorted(variants, key=lambda v: (v.extent > 0, v.extent, v.factor)):
         model = with_fibrosis(postop, v)
@@ -433,6 +435,8 @@ def run_maneuvers(
             model.tongue, np.zeros(len(model.tongue.bundle_names)), scale, guess, None
         ).x
         rest = (model.tongue.tip_position(x_rest), x_rest)
+        if parent is None:  # the pre-op maneuver's motion from its rest state, from this rest
+            guesses = [None if g is None else x_rest + (g - guess) for g in guesses]
         done += 1
         solutions = []
         for p, g in zip(patterns, guesses, strict=True):
