@@ -197,8 +197,8 @@ def test_evaluate_travelled_distances(evaluated):
 @pytest.mark.xfail(
     strict=True,
     reason="known disagreement: in our model fibrosis near the right lateral border lets the tip "
-    "travel a little further forward, to the right and back (at 141 mm^3: right 6.52 mm without "
-    "fibrosis, 6.60 mm at 14 mm x 24; forward 5 % and retraction 1-3 % further); the brief expects "
+    "travel a little further forward, to the right and back (at 141 mm^3: right 6.46 mm without "
+    "fibrosis, 6.51 mm at 14 mm x 24; forward 6 % and retraction 2 % further); the brief expects "
     "no more than without fibrosis, and the paper saw no noticeable change forward",
 )
 @pytest.mark.parametrize("maneuver", FIBROSIS_HELPS)
