@@ -114,6 +114,23 @@ def test_tangent_matches_finite_differences_of_forces(with_fibres):
     np.testing.assert_allclose((K - K.T).toarray(), 0.0, atol=1e-9 * abs(K).max())
 
 
+def test_element_forces_assemble_to_the_forces_and_follow_their_own_scale():
+    """Each element's nodal forces sum by node to the assembled forces, and changing one
+    element's stiffness scale changes that element's forces only."""
+    model, rng = _model(seed=3)
+    x = _deformed(model, rng)
+    per_element = Evaluator(model).element_forces(x)  # (E, 8, 3)
+    assembled = np.zeros_like(x)
+    np.add.at(assembled, model.mesh.hexes, per_element)
+    np.testing.assert_allclose(assembled, internal_forces(model, x), rtol=1e-12, atol=1e-14)
+    scale = model.scale.copy()
+    scale[2] *= 3.0
+    changed = Evaluator(model.with_stiffness_scale(scale)).element_forces(x)
+    others = np.arange(model.mesh.element_count) != 2
+    np.testing.assert_array_equal(changed[others], per_element[others])
+    assert not np.allclose(changed[2], per_element[2])
+
+
 def test_fibre_force_per_excitation_is_the_linear_response_to_excitation():
     model, rng = _model(seed=5)
     x = _deformed(model, rng)

@@ -212,6 +212,15 @@ class Evaluator:
         d = self._model_arrays(excitation, u_scale)
         return kernels.launch_forces(self._positions(x), self.hex, self.params, d, self.device)
 
+    def element_forces(self, x: np.ndarray) -> np.ndarray:
+        """(E, 8, 3): each element's internal nodal forces at positions x (N, 3), before
+        assembly; zero for an inverted element. An element's forces depend only on its own
+        stiffness scale and fibres."""
+        d = self._model_arrays(None, 1.0)
+        return kernels.launch_element_forces(
+            self._positions(x), self.hex, self.params, d, self.device
+        )
+
     def tangent_values(
         self,
         x: np.ndarray,

@@ -403,6 +403,29 @@ def forces_kernel(
 
 
 @wp.kernel(enable_backward=False)
+def element_forces_kernel(
+    x: wp.array(dtype=wp.vec3d),
+    h: HexArrays,
+    m: MaterialParams,
+    d: ModelArrays,
+    offset: int,
+    f_out: wp.array2d(dtype=wp.vec3d),
+):
+    """Each element's own nodal forces (E, 8), as :func:`forces_kernel` computes them before
+    assembly (zero for an inverted element)."""
+    e = wp.tid() + offset
+    tj = element_volume_ratio(x, h, e)
+    if tj[1] <= f64(0.0):
+        return
+    p = d.scale[e] * m.kappa * (tj[0] - f64(1.0))
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        P = h.wdv[e, q] * gauss_stress(F, p, e, m, d)
+        for a in range(8):
+            f_out[e, a] = f_out[e, a] + P * h.grads[e, q, a]
+
+
+@wp.kernel(enable_backward=False)
 def tangent_kernel(
     x: wp.array(dtype=wp.vec3d),
     h: HexArrays,
@@ -578,6 +601,23 @@ def launch_forces(x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, 
 
     parts = _run_ranges(launch, _element_ranges(n_el, device))
     return sum(parts[1:], parts[0]), theta.numpy(), jmin.numpy()
+
+
+def launch_element_forces(
+    x: wp.array, h: HexArrays, m: MaterialParams, d: ModelArrays, device: str
+) -> np.ndarray:
+    """(E, 8, 3): each element's nodal forces before assembly (:func:`launch_forces` sums
+    them by node)."""
+    n_el = h.nodes.shape[0]
+    f = wp.zeros((n_el, 8), dtype=wp.vec3d, device=device)
+
+    def launch(offset: int, size: int) -> None:
+        wp.launch(
+            element_forces_kernel, dim=size, inputs=[x, h, m, d, offset], outputs=[f], device=device
+        )  # each range writes its own elements' rows
+
+    _run_ranges(launch, _element_ranges(n_el, device))
+    return f.numpy()
 
 
 def launch_tangent(

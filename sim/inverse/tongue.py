@@ -171,16 +171,16 @@ class TongueTracking:
         if model.activation_stiffening:
             from sim.muscles.model import STIFFENING_FACTOR
 
-            base_scale = fe.scale
-            f0 = Evaluator(fe).forces(x)[0].reshape(-1)
             summed = model.members.astype(float) @ u
             below = summed < 1.0
-            for b in range(B):
-                w = STIFFENING_FACTOR * (model.members[:, b] & below)
-                if not w.any():
-                    continue
-                stiffer = fe.with_stiffness_scale(base_scale + w)
-                G[:, b] -= Evaluator(stiffer).forces(x)[0].reshape(-1) - f0
+            stiffening = model.members & below[:, None]  # (E, B): where u_b raises s_e
+            if stiffening.any():
+                # an element's forces depend on its own scale alone, so one evaluation with
+                # every such element 9 stiffer gives each element's change, then summed per
+                # bundle (instead of one evaluation of the whole mesh per bundle)
+                stiffer = fe.with_stiffness_scale(fe.scale + STIFFENING_FACTOR * below)
+                change = Evaluator(stiffer).element_forces(x) - Evaluator(fe).element_forces(x)
+                G -= np.asarray(_element_scatter(model.mesh, change) @ stiffening)
         return G
 
     def respond(self, excitation: np.ndarray, start: TrackingState | None = None) -> Response:
@@ -208,6 +208,18 @@ class TongueTracking:
         vals = np.broadcast_to(weights[:, :, None], (p, k, 3))
         n = 3 * self.model.mesh.node_count
         return sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * p, n))
+
+
+def _element_scatter(mesh, per_element: np.ndarray):
+    """(3N, E) sparse: column e holds element e's nodal forces ``per_element[e]`` ((E, 8, 3))
+    at its nodes' DOFs."""
+    import scipy.sparse as sp
+
+    n_el = per_element.shape[0]
+    rows = (3 * np.asarray(mesh.hexes)[:, :, None] + np.arange(3)).reshape(n_el, 24)
+    cols = np.repeat(np.arange(n_el), 24)
+    shape = (3 * mesh.node_count, n_el)
+    return sp.csc_matrix((per_element.reshape(-1), (rows.ravel(), cols)), shape=shape)
 
 
 def default_controls(model) -> tuple[str, ...]:
