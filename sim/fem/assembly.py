@@ -263,16 +263,21 @@ class Evaluator:
         )
 
 
+def element_force_matrix(mesh, element: np.ndarray, per_entry: np.ndarray) -> sp.csc_matrix:
+    """(3N, K) sparse matrix whose column k holds the nodal forces ``per_entry[k]`` ((K, 8,
+    3)) at the DOFs of the nodes of element ``element[k]``."""
+    k = len(element)
+    nodes = np.asarray(mesh.hexes)[element]  # (K, 8)
+    rows = (3 * nodes[:, :, None] + np.arange(3)).reshape(k, 24)
+    cols = np.repeat(np.arange(k), 24)
+    n = 3 * mesh.node_count
+    return sp.csc_matrix((per_entry.reshape(-1), (rows.ravel(), cols)), shape=(n, k))
+
+
 def fibre_force_matrix(model: FEModel, per_entry: np.ndarray) -> sp.csc_matrix:
     """(3N, M) sparse matrix whose column k is fibre entry k's assembled nodal force
     ``per_entry[k]`` ((M, 8, 3), e.g. from :meth:`Evaluator.fibre_force_per_excitation`)."""
-    fib = model.fibre_entries
-    m = len(fib)
-    nodes = np.asarray(model.mesh.hexes)[fib.element]  # (M, 8)
-    rows = (3 * nodes[:, :, None] + np.arange(3)).reshape(m, 24)
-    cols = np.repeat(np.arange(m), 24)
-    n = 3 * model.mesh.node_count
-    return sp.csc_matrix((per_entry.reshape(-1), (rows.ravel(), cols)), shape=(n, m))
+    return element_force_matrix(model.mesh, model.fibre_entries.element, per_entry)
 
 
 def internal_forces(model: FEModel, x: np.ndarray, device: str | None = None) -> np.ndarray:

@@ -342,8 +342,8 @@ class SparseFactor:
 
     def _upper(self, A: sp.csr_matrix) -> sp.csr_matrix:
         """The upper triangle of A (sorted CSR), with the entries' selection kept while the
-        pattern stays the same (every Newton matrix of one mesh): ``sp.triu`` took 15 ms
-        per factorisation at 16 mm^3, the kept selection 2 ms."""
+        pattern stays the same (every Newton matrix of one mesh): ``sp.triu`` took 46 ms
+        per factorisation at 16 mm^3, the kept selection 5-9 ms."""
         cached = self._triu
         if not (
             cached is not None

@@ -15,7 +15,9 @@ excitation of bundle b adds, made of three parts, each exact:
 - activation stiffening: the Mooney-Rivlin and bulk stresses are linear in each element's
   stiffness scale s_e = 1 + 9 clip(a_e, 0, 1), so the internal force changes by
   f_int(x; s + 9 m_b) - f_int(x; s) per unit u_b (m_b: the elements of bundle b whose summed
-  excitation is below 1); two force evaluations per bundle, no finite-difference error.
+  excitation is below 1); no finite-difference error. An element's forces depend on its own
+  scale alone, so two element-force evaluations (every such element at s and at s + 9) give
+  each element's change, summed per bundle (not one evaluation of the mesh per bundle).
 
 The tracked points are few (one tip, or two lateral points) and the controls many (21
 bundles), so H = E K^-1 G C is formed by the adjoint: one solve with the tangent at the
@@ -150,7 +152,7 @@ class TongueTracking:
     def force_per_excitation(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(3N, B) float, N: g_b, the net nodal force one unit of excitation of each bundle
         adds at positions ``x`` and bundle excitations ``u`` (module docstring)."""
-        from sim.fem.assembly import Evaluator, fibre_force_matrix
+        from sim.fem.assembly import Evaluator, element_force_matrix, fibre_force_matrix
         from sim.muscles.model import fe_model
 
         model = self.model
@@ -180,7 +182,8 @@ class TongueTracking:
                 # bundle (instead of one evaluation of the whole mesh per bundle)
                 stiffer = fe.with_stiffness_scale(fe.scale + STIFFENING_FACTOR * below)
                 change = Evaluator(stiffer).element_forces(x) - Evaluator(fe).element_forces(x)
-                G -= np.asarray(_element_scatter(model.mesh, change) @ stiffening)
+                every = np.arange(model.mesh.element_count)
+                G -= np.asarray(element_force_matrix(model.mesh, every, change) @ stiffening)
         return G
 
     def respond(self, excitation: np.ndarray, start: TrackingState | None = None) -> Response:
@@ -208,18 +211,6 @@ class TongueTracking:
         vals = np.broadcast_to(weights[:, :, None], (p, k, 3))
         n = 3 * self.model.mesh.node_count
         return sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * p, n))
-
-
-def _element_scatter(mesh, per_element: np.ndarray):
-    """(3N, E) sparse: column e holds element e's nodal forces ``per_element[e]`` ((E, 8, 3))
-    at its nodes' DOFs."""
-    import scipy.sparse as sp
-
-    n_el = per_element.shape[0]
-    rows = (3 * np.asarray(mesh.hexes)[:, :, None] + np.arange(3)).reshape(n_el, 24)
-    cols = np.repeat(np.arange(n_el), 24)
-    shape = (3 * mesh.node_count, n_el)
-    return sp.csc_matrix((per_element.reshape(-1), (rows.ravel(), cols)), shape=shape)
 
 
 def default_controls(model) -> tuple[str, ...]:

@@ -161,10 +161,10 @@ def wound_of(resection) -> Wound:
 class SutureFrame:
     """One step: ``stage`` ``"pull"`` or ``"settle"``, ``step`` index within the stage
     (pull step 0 is the rest state, before the forces act; settle step 0 the first step),
-        ``time`` s within the stage, ``progress`` in [0, 1] over the whole suture;
-        ``surface_vertices`` (V, 3) m of the embedded surface (faces: the wound's voxel surface);
-        ``force_points``/``force_vectors`` (P, 3) m / N and ``targets`` (P, 3) m (empty in stage 2);
-        ``knots`` (K, 2, 3) m the knot end points (empty in stage 1); ``max_target_distance`` m."""
+    ``time`` s within the stage, ``progress`` in [0, 1] over the whole suture;
+    ``surface_vertices`` (V, 3) m of the embedded surface (faces: the wound's voxel surface);
+    ``force_points``/``force_vectors`` (P, 3) m / N and ``targets`` (P, 3) m (empty in stage 2);
+    ``knots`` (K, 2, 3) m the knot end points (empty in stage 1); ``max_target_distance`` m."""
 
     stage: str
     step: int
