@@ -51,7 +51,8 @@ def test_stream_of_frames_ends_in_result(sutured):
     assert isinstance(result, SutureResult)
     assert all(isinstance(f, SutureFrame) for f in steps)
     progress = [f.progress for f in steps]
-    assert np.all(np.diff(progress) > 0) and progress[0] == 0 and progress[-1] <= 1
+    assert np.all(np.diff(progress) > 0) and progress[0] == 0
+    np.testing.assert_allclose(progress[-1], 1.0)  # settled to the end, however short stage 1 was
     assert {f.stage for f in steps} == {"pull", "settle"}
     first = steps[0]
     assert first.surface_vertices.shape == wound.voxel.surface_vertices.shape

@@ -381,7 +381,9 @@ def suture(
                     "settle",
                     settled - 1,
                     state.t,
-                    (params.pull_steps + min(state.t, duration) / params.settle_time_step) / total,
+                    # of the steps left once stage 1 ended (it may end before pull_steps)
+                    (pulled + min(state.t, duration) / params.settle_time_step)
+                    / (pulled + settle_steps),
                     surface.values(x),
                     empty,
                     empty,
