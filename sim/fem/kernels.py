@@ -374,6 +374,21 @@ def gauss_stress(F: wp.mat33d, p: f64, e: int, m: MaterialParams, d: ModelArrays
     return P
 
 
+@wp.func
+def element_nodal_forces(
+    x: wp.array(dtype=wp.vec3d), h: HexArrays, m: MaterialParams, d: ModelArrays, e: int, theta: f64
+):
+    """Element e's internal forces on its 8 nodes, at volume ratio θ (its pressure sκ(θ-1))."""
+    p = d.scale[e] * m.kappa * (theta - f64(1.0))
+    fe = mat83d()
+    for q in range(8):
+        F = gauss_F(x, h, e, q)
+        P = h.wdv[e, q] * gauss_stress(F, p, e, m, d)
+        for a in range(8):
+            fe[a] = fe[a] + P * h.grads[e, q, a]
+    return fe
+
+
 @wp.kernel(enable_backward=False)
 def forces_kernel(
     x: wp.array(dtype=wp.vec3d),
@@ -391,13 +406,7 @@ def forces_kernel(
     jmin_out[e] = tj[1]
     if tj[1] <= f64(0.0):
         return
-    p = d.scale[e] * m.kappa * (tj[0] - f64(1.0))
-    fe = mat83d()
-    for q in range(8):
-        F = gauss_F(x, h, e, q)
-        P = h.wdv[e, q] * gauss_stress(F, p, e, m, d)
-        for a in range(8):
-            fe[a] = fe[a] + P * h.grads[e, q, a]
+    fe = element_nodal_forces(x, h, m, d, e, tj[0])
     for a in range(8):
         wp.atomic_add(f_out, h.nodes[e, a], fe[a])
 
@@ -417,12 +426,9 @@ def element_forces_kernel(
     tj = element_volume_ratio(x, h, e)
     if tj[1] <= f64(0.0):
         return
-    p = d.scale[e] * m.kappa * (tj[0] - f64(1.0))
-    for q in range(8):
-        F = gauss_F(x, h, e, q)
-        P = h.wdv[e, q] * gauss_stress(F, p, e, m, d)
-        for a in range(8):
-            f_out[e, a] = f_out[e, a] + P * h.grads[e, q, a]
+    fe = element_nodal_forces(x, h, m, d, e, tj[0])
+    for a in range(8):
+        f_out[e, a] = fe[a]
 
 
 @wp.kernel(enable_backward=False)
