@@ -239,3 +239,34 @@ def test_shift_falls_back_to_the_diagonal_where_no_stress_explains_the_indefinit
     np.testing.assert_allclose(
         (K + shift.tau * sp.diags(np.abs(K.diagonal()))) @ dx, rhs, atol=1e-8
     )
+
+
+def test_shifted_newton_matrix_equals_the_sparse_sum_on_any_pattern():
+    """K + τ D formed on K's own pattern (value arrays summed) equals SciPy's sparse sum,
+    for the local shift on the same pattern, for one on another pattern, and for the
+    diagonal shift (with a stored zero on K's diagonal, and with a row lacking one)."""
+    import scipy.sparse as sp
+
+    from sim.fem.static import NewtonShift
+
+    rng = np.random.default_rng(2)
+    A = sp.random(40, 40, density=0.2, random_state=3, format="csr")
+    K = (A + A.T + sp.eye(40)).tocsr()
+    diagonal = K.indices == np.repeat(np.arange(40), np.diff(K.indptr))
+    K.data[diagonal] *= rng.choice([0.0, -2.0, 3.0], 40)
+    same = sp.csr_matrix((rng.random(K.nnz), K.indices.copy(), K.indptr.copy()), shape=K.shape)
+    other = sp.random(40, 40, density=0.1, random_state=4, format="csr")
+    shift = NewtonShift(max_step=1.0)
+    shift.tau = 0.7
+    for D in (same, other):
+        expected = (K + 0.7 * D).toarray()
+        np.testing.assert_allclose(shift.matrix(K, D).toarray(), expected, rtol=1e-15)
+    expected = K + sp.diags(0.7 * np.abs(K.diagonal()))
+    np.testing.assert_allclose(shift.matrix(K).toarray(), expected.toarray(), rtol=1e-15)
+    np.testing.assert_allclose(shift.matrix(K).toarray(), expected.toarray(), rtol=1e-15)  # kept
+    no_diagonal = sp.csr_matrix(np.triu(np.ones((5, 5)), 1) + np.eye(5, k=-1))
+    np.testing.assert_allclose(
+        shift.matrix(no_diagonal).toarray(), no_diagonal.toarray(), rtol=1e-15
+    )  # |diag| = 0: no shift, and the missing diagonal is no error
+    shift.tau = 0.0
+    assert shift.matrix(K) is K

@@ -273,6 +273,7 @@ class NewtonShift:
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
         self.bad: float | None = None  # the largest τ that failed lately (fading)
+        self._diagonal = None  # (a matrix, its diagonal's positions) for the diagonal shift
 
     @classmethod
     def for_mesh(cls, mesh, local=None) -> NewtonShift:
@@ -288,11 +289,26 @@ class NewtonShift:
         return self.TAU_LOCAL_MAX if self.local is not None else self.TAU_MAX
 
     def matrix(self, K, D_local=None):
+        """K + τ D on K's own sparsity pattern where D's is the same (the local shift is
+        built on the mesh's pattern): a sum of value arrays, where SciPy's general sparse
+        sum took 33 ms per Newton matrix at 16 mm^3."""
         if self.tau == 0.0:
             return K
         if D_local is not None:
-            return K + self.tau * D_local
-        return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
+            if not _same_pattern(K, D_local):
+                return K + self.tau * D_local
+            values = K.data + self.tau * D_local.data
+        else:
+            if self._diagonal is None or not _same_pattern(K, self._diagonal[0]):
+                self._diagonal = (K, _diagonal_positions(K))  # kept for the next iterations
+            diagonal = self._diagonal[1]
+            if diagonal is None:
+                return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
+            values = K.data.copy()
+            values[diagonal] += self.tau * np.abs(values[diagonal])
+        out = sp.csr_matrix((values, K.indices, K.indptr), shape=K.shape, copy=False)
+        out.has_sorted_indices = K.has_sorted_indices
+        return out
 
     def direction(
         self, factor: SparseFactor, K, symmetric: bool, rhs: np.ndarray, rtol: float = 1e-8
@@ -363,6 +379,25 @@ class NewtonShift:
             return
         last = self.floor * (0.1 if self.local is not None else 1.0)
         self.tau = new if new > 1.01 * last else 0.0
+
+
+def _same_pattern(A: sp.csr_matrix, B: sp.csr_matrix) -> bool:
+    """Whether two CSR matrices have the same sparsity pattern (entry for entry)."""
+    if A.shape != B.shape or A.nnz != B.nnz:
+        return False
+    if A.indptr is B.indptr and A.indices is B.indices:
+        return True
+    return np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
+
+
+def _diagonal_positions(K: sp.csr_matrix) -> np.ndarray | None:
+    """The positions of K's diagonal entries in K.data, or None when a row has no stored
+    diagonal entry or stores it twice."""
+    rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+    positions = np.flatnonzero(K.indices == rows)
+    if len(positions) != K.shape[0]:
+        return None
+    return positions
 
 
 def newton(system, x, lam, tol, factor, opts, norms):
