@@ -139,3 +139,30 @@ def test_refactorising_after_solves_on_several_threads_is_safe():
     residuals = [float(v) for v in run.stdout.split()]
     assert len(residuals) == 3
     np.testing.assert_array_less(residuals, 1e-8)
+
+
+@pytest.mark.parametrize(
+    ("spread", "converges"), [(0.1, True), (0.6, False)], ids=["rate 0.1", "rate 0.6"]
+)
+def test_refinement_against_a_nearby_matrix_converges_at_its_rate_or_gives_up(spread, converges):
+    """Refinement of A x = b with the factor of M: the error shrinks by I - M^-1 A each step,
+    here a spectral radius ``spread``. At 0.1 it reaches 1e-6 in 6 steps and equals A^-1 b;
+    at 0.6 it would need 27, more than the 8 allowed, so it gives up after its second
+    step instead of spending all 8."""
+    n = 10
+    M = _laplacian(n, 1.0)
+    rng = np.random.default_rng(5)
+    D = sp.diags(1.0 + spread * rng.uniform(-1.0, 1.0, n**3))
+    A = (D @ M).tocsr()  # M^-1 A = M^-1 D M: similar to D, eigenvalues 1 ± spread
+    b = rng.standard_normal((n**3, 2))
+    with SparseFactor(symmetric=True) as factor:
+        factor.factorize(M)
+        calls = []
+        solve = factor._active.solve
+        factor._active.solve = lambda r: calls.append(1) or solve(r)
+        x = factor.solve_nearby(A, b, rtol=1e-6)
+    if converges:
+        assert x is not None and len(calls) <= 7
+        np.testing.assert_allclose(A @ x, b, atol=1e-6 * np.linalg.norm(b, axis=0).max())
+    else:
+        assert x is None and len(calls) <= 3

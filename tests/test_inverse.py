@@ -213,6 +213,36 @@ def test_failed_forward_solves_are_rejected_steps_not_crashes():
     assert result.iterations <= 20
 
 
+def test_sensitivities_are_computed_only_for_responses_the_iteration_goes_on_from():
+    """A model may hand back its sensitivities as a function: the iteration calls it for the
+    start and for each accepted trial it steps from, never for the final response, and the
+    result is the same as with sensitivities computed up front."""
+
+    class Lazy(SpringLattice):
+        def respond(self, excitation, start=None):
+            eager = super().respond(excitation, start)
+            response = Response(eager.positions, lambda: self.count(eager), eager.state)
+            self.responses.append(response)
+            return response
+
+        def count(self, eager):
+            self.computed += 1
+            return eager.sensitivities
+
+    truth = (0.3, 0.6, 0.2)
+    lazy = Lazy(("FWD", "DOWN", "LEFT"))
+    lazy.responses, lazy.computed = [], 0
+    target = SpringLattice(("FWD", "DOWN", "LEFT")).tip_at(truth)
+    result = solve_inverse(lazy, target)
+    eager = solve_inverse(SpringLattice(("FWD", "DOWN", "LEFT")), target)
+    assert result.status == "reached" and result.iterations >= 2
+    assert lazy.computed < len(lazy.responses)  # the final one at least was never asked
+    assert callable(lazy.responses[-1]._sensitivities)
+    np.testing.assert_allclose(
+        list(result.excitations.values()), list(eager.excitations.values()), rtol=0, atol=0
+    )
+
+
 def test_bad_input_is_rejected():
     model = SpringLattice(("FWD",))
     with pytest.raises(InverseError, match="finite"):

@@ -392,22 +392,31 @@ class SparseFactor:
         """A^-1 b for a matrix A near the factorised one (e.g. the tangent one Newton step
         after the last factorisation) by iterative refinement against A preconditioned by the
         factorisation, to relative residual ``rtol`` per column within ``iterations`` steps;
-        None if it does not get there or a step gains less than a factor 5 (then factorise
-        A)."""
+        None as soon as the mean rate so far (the residual falls unevenly: a factor 100, then
+        2, then 100) would not get there within the steps left, or if a step diverges (then
+        factorise A: each step costs about a tenth of a factorisation)."""
         if self._active is None:
             raise RuntimeError("no factorisation: call factorize() first")
         b = np.asarray(b, dtype=np.float64)
         rhs = b.reshape(b.shape[0], -1)
         scale = np.maximum(_column_norms(rhs), np.finfo(float).tiny)
         x = self._active.solve(rhs)
-        last = np.inf
-        for _ in range(iterations):
+        first = last = None
+        for step in range(iterations + 1):
             r = rhs - A @ x
             worst = float(np.max(_column_norms(r) / scale))
             if worst <= rtol:
                 return x.reshape(b.shape) if np.all(np.isfinite(x)) else None
-            if not worst < 0.2 * last:  # too slow (or diverging): factorising A is cheaper
+            if step == iterations or not np.isfinite(worst):
                 return None
+            if first is None:
+                first = worst
+            elif not worst < last:
+                return None  # diverging
+            else:
+                rate = (worst / first) ** (1.0 / step)
+                if worst * rate ** (iterations - step) > rtol:
+                    return None  # too slow: factorising A is cheaper
             last = worst
             x = x + self._active.solve(r)
         return None

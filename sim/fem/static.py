@@ -62,9 +62,12 @@ class TangentSolver:
         self._nearby = nearby  # Newton's last factorisation, of a tangent near K(x)
         self._lock = threading.Lock()
 
-    def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
-        """K^-1 rhs (``transpose``: K^-T rhs) for rhs (3N,), (3N, k) or (N, 3); the result
-        has the shape of rhs."""
+    def solve(
+        self, rhs: np.ndarray, transpose: bool = False, rtol: float | None = None
+    ) -> np.ndarray:
+        """K^-1 rhs (``transpose``: K^-T rhs) for rhs (3N,), (3N, k) or (N, 3), to relative
+        residual ``rtol`` per column (default: the factorisation's ``refine_rtol``, 1e-10);
+        the result has the shape of rhs."""
         rhs = np.asarray(rhs, dtype=float)
         n = self._system.disc.dof_count
         if rhs.size % n or not (rhs.shape[0] == n or rhs.shape == (n // 3, 3)):
@@ -83,7 +86,8 @@ class TangentSolver:
                     K = K.T.tocsr()
                 if key not in self._factors:
                     if self._nearby is not None and not key:  # refine against K with Newton's
-                        out = self._nearby.solve_nearby(K, flat, rtol=self._nearby.refine_rtol)
+                        tol = self._nearby.refine_rtol if rtol is None else rtol
+                        out = self._nearby.solve_nearby(K, flat, rtol=tol)
                         self._nearby.release()
                         self._nearby = None
                     if out is None:
@@ -91,7 +95,7 @@ class TangentSolver:
                         factor.factorize(K)
                         self._factors[key] = factor
             if out is None:
-                out = self._factors[key].solve(flat)
+                out = self._factors[key].solve(flat, rtol=rtol)
         out[~free] = 0.0
         return out.reshape(rhs.shape)
 
@@ -125,9 +129,11 @@ class StaticResult:
     factorizations: int = 0
     assemblies: int = 0
 
-    def solve_tangent(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
+    def solve_tangent(
+        self, rhs: np.ndarray, transpose: bool = False, rtol: float | None = None
+    ) -> np.ndarray:
         """K^-1 rhs (or K^-T rhs) with K the tangent at ``x``: see :class:`TangentSolver`."""
-        return self.tangent.solve(rhs, transpose)
+        return self.tangent.solve(rhs, transpose, rtol)
 
 
 @dataclass(frozen=True)

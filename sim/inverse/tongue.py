@@ -47,6 +47,11 @@ from sim.inverse.tracking import (
     solve_inverse,
 )
 
+SENSITIVITY_RTOL = 1e-6
+"""Relative residual of the adjoint solve K^-T E^T: the Gauss-Newton model needs dy/da to a
+few digits, not to the 1e-10 of a default tangent solve, and to 1e-6 the refinement with
+Newton's last factorisation mostly gets there without factorising the tangent anew."""
+
 
 def trial_newton_options():
     """Newton settings for the forward solves of an inverse simulation: they start from a
@@ -190,13 +195,19 @@ class TongueTracking:
         a = np.clip(np.asarray(excitation, dtype=float), 0.0, 1.0)
         result = self.solve(a, self.start if start is None else start.x)
         x = result.x
-        u = self.bundle_excitation(a)
-        G = self.force_per_excitation(x, u) @ self._C  # (3N, m)
-        E = self._tracking_rows()  # (3P, 3N): y = E x
-        adjoint = result.static.solve_tangent(E.T.toarray(), transpose=True)  # (3N, 3P)
-        result.static.tangent.release()
-        sens = (adjoint.T @ G).reshape(len(self.points), 3, len(self.controls))
-        return Response(self.tracked(x), sens, TrackingState(a, x))
+
+        def sensitivities() -> np.ndarray:  # on first use only (see Response)
+            try:
+                G = self.force_per_excitation(x, self.bundle_excitation(a)) @ self._C  # (3N, m)
+                E = self._tracking_rows()  # (3P, 3N): y = E x
+                adjoint = result.static.solve_tangent(  # (3N, 3P)
+                    E.T.toarray(), transpose=True, rtol=SENSITIVITY_RTOL
+                )
+            finally:
+                result.static.tangent.release()
+            return (adjoint.T @ G).reshape(len(self.points), 3, len(self.controls))
+
+        return Response(self.tracked(x), sensitivities, TrackingState(a, x))
 
     def _tracking_rows(self):
         """(3P, 3N) sparse E with the tracked points' coordinates y = E x (DOF 3n + d)."""

@@ -46,18 +46,29 @@ class ForwardSolveError(RuntimeError):
     code = "no_equilibrium"
 
 
-@dataclass(frozen=True)
 class Response:
     """A forward model's quasi-static equilibrium seen through its tracked points.
 
     ``positions``: (P, 3) float, m. ``sensitivities``: (P, 3, m) float, m per unit excitation,
-    d positions / d excitation at this equilibrium. ``state``: opaque, handed back to the
-    model as the start of the next solve (a warm start), or None.
+    d positions / d excitation at this equilibrium; a model may give instead a function of
+    no arguments that computes them, called on first access (the iteration needs them only
+    for the trials it accepts and goes on from, so a final or rejected trial costs no
+    sensitivity solve). ``state``: opaque, handed back to the model as the start of the next
+    solve (a warm start), or None.
     """
 
-    positions: np.ndarray
-    sensitivities: np.ndarray
-    state: Any = None
+    __slots__ = ("positions", "state", "_sensitivities")
+
+    def __init__(self, positions: np.ndarray, sensitivities, state: Any = None) -> None:
+        self.positions = positions
+        self.state = state
+        self._sensitivities = sensitivities
+
+    @property
+    def sensitivities(self) -> np.ndarray:
+        if callable(self._sensitivities):
+            self._sensitivities = np.asarray(self._sensitivities(), dtype=float)
+        return self._sensitivities
 
 
 class TrackedModel(Protocol):
