@@ -166,3 +166,26 @@ def test_refinement_against_a_nearby_matrix_converges_at_its_rate_or_gives_up(sp
         np.testing.assert_allclose(A @ x, b, atol=1e-6 * np.linalg.norm(b, axis=0).max())
     else:
         assert x is None and len(calls) <= 3
+
+
+def test_factorisations_are_bitwise_reproducible():
+    """MKL runs in its conditional-numerical-reproducibility mode (unless $MKL_CBWR says
+    otherwise), so the same matrix factorised and solved again on the same threads gives
+    the same bits: the planner's results do not depend on thread timing."""
+    import os
+
+    from sim.fem.linear import MKL_CBWR_AUTO, MKL_CBWR_BRANCH, _library_handle
+
+    lib = _library_handle().libmkl
+    if not os.environ.get("MKL_CBWR"):
+        assert lib.MKL_CBWR_Get(MKL_CBWR_BRANCH) == MKL_CBWR_AUTO
+    A = _laplacian(18, -0.3)  # indefinite: Bunch-Kaufman LDLᵀ, single precision, refined
+    b = np.random.default_rng(6).standard_normal(A.shape[0])
+    solutions = []
+    for _ in range(3):
+        with SparseFactor(symmetric=True) as factor:
+            factor.factorize(A)
+            solutions.append(factor.solve(b))
+    np.testing.assert_allclose(A @ solutions[0], b, atol=1e-8 * np.linalg.norm(b))
+    for x in solutions[1:]:
+        np.testing.assert_array_equal(x, solutions[0])

@@ -46,10 +46,37 @@ SYMMETRIC_INDEFINITE = -2
 UNSYMMETRIC = 11
 
 
+MKL_CBWR_BRANCH = 1
+MKL_CBWR_AUTO = 2
+
+
 @lru_cache(maxsize=1)
 def _library_handle() -> pypardiso.PyPardisoSolver:
     # locating and loading MKL takes ~1 s (pypardiso searches the file system); do it once
-    return pypardiso.PyPardisoSolver()
+    solver = pypardiso.PyPardisoSolver()
+    _reproducible(solver.libmkl)
+    return solver
+
+
+def _reproducible(lib) -> None:
+    """MKL's conditional numerical reproducibility (CNR, the AUTO branch), unless
+    ``$MKL_CBWR`` chooses a mode: with the thread count fixed per handle, Pardiso's
+    factorisations are then bitwise the same from run to run on one machine. Without it,
+    the parallel factorisation's sums ran in varying order: the same HG solve differed
+    by 3e-17 m between two runs, and the suture, whose contact onsets and line searches
+    amplify such differences, took 37, 28 and 27 factorisations in three runs of one case
+    (the first with a failed and retried time step); with it, 33 in each of three runs and
+    the same surface to the last digit. Factorisation time is unchanged within the noise
+    (medians of 7 at 16 mm^3: 0.36 / 0.26 s without, 0.27 / 0.32 s with)."""
+    if os.environ.get("MKL_CBWR"):
+        return
+    lib.MKL_CBWR_Get.restype = ctypes.c_int
+    lib.MKL_CBWR_Get.argtypes = [ctypes.c_int]
+    if lib.MKL_CBWR_Get(MKL_CBWR_BRANCH) == MKL_CBWR_AUTO:
+        return
+    lib.MKL_CBWR_Set.restype = ctypes.c_int
+    lib.MKL_CBWR_Set.argtypes = [ctypes.c_int]
+    lib.MKL_CBWR_Set(MKL_CBWR_AUTO)  # fails (non-zero) once MKL has computed: then as it is
 
 
 @lru_cache(maxsize=1)
