@@ -22,7 +22,10 @@ excitation of bundle b adds, made of three parts, each exact:
 The tracked points are few (one tip, or two lateral points) and the controls many (21
 bundles), so H = E K^-1 G C is formed by the adjoint: one solve with the tangent at the
 solution for the 3P columns of E^T (K is symmetric; K^-T otherwise), then H = (K^-T E^T)^T G C.
-At 16 mm^3 that is 3 right-hand sides instead of 21 per forward solve.
+At 16 mm^3 that is 3 right-hand sides instead of 21 per forward solve. A response computes
+them only when the iteration first asks (:class:`~sim.inverse.tracking.Response`), so the
+last response and rejected trials cost none, and the adjoint is solved to
+:data:`SENSITIVITY_RTOL`.
 
 The next forward solve starts from the last equilibrium. (Starting it from the linear
 prediction x + (dx/da) (a_new - a) was tried and is worse: activation stiffening makes the
