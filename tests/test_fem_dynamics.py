@@ -79,3 +79,35 @@ def test_adaptive_stepping_halves_a_failing_step_and_still_settles():
     assert steps.min() < opts.dt  # it did halve
     assert np.all(steps <= opts.dt + 1e-12)
     np.testing.assert_allclose(states[-1].x, static.x, atol=2e-3 * sag)
+
+
+def test_a_step_whose_newton_steps_stay_blocked_fails_early(monkeypatch):
+    """Newton steps that the line search cuts below 1 % of their length (an element about
+    to invert blocks the direction) end the time step after ``blocked_steps`` of them in a
+    row, instead of crawling to ``max_iterations``; steps cut less do not count."""
+    import pytest
+
+    import sim.fem.dynamics as dyn
+
+    def cut_to(fraction, calls):
+        def search(residual, x, dx, r0, norm, steps, eta=0.9):
+            calls.append(fraction)
+            r, _ = residual(x + fraction * dx)
+            return fraction, r, norm(r)
+
+        return search
+
+    model = _cantilever()
+    opts = DynamicsOptions(dt=0.01, max_iterations=12)
+    calls = []
+    monkeypatch.setattr(dyn, "line_search", cut_to(0.005, calls))
+    with pytest.raises(dyn.DynamicSolveError, match="stuck"):
+        list(simulate(model, duration=0.01, options=opts))
+    assert len(calls) == opts.blocked_steps == 4
+    calls = []
+    monkeypatch.setattr(dyn, "line_search", cut_to(0.02, calls))
+    with pytest.raises(dyn.DynamicSolveError, match="did not converge in 12"):
+        list(simulate(model, duration=0.01, options=opts))
+    assert len(calls) == 12
+    with pytest.raises(ValueError, match="blocked_steps"):
+        DynamicsOptions(blocked_steps=0)

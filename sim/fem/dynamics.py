@@ -49,6 +49,10 @@ from sim.fem.model import FEModel
 from sim.fem.secant import SecantMemory
 from sim.fem.static import LineMemo, line_search
 
+BLOCKED_STEP = 0.01
+"""A Newton step whose line search keeps less than this fraction of it is blocked (by an
+element about to invert); ``DynamicsOptions.blocked_steps`` of them in a row end the step."""
+
 
 class DynamicSolveError(RuntimeError):
     """A time step's Newton iterations did not converge."""
@@ -78,7 +82,12 @@ class DynamicsOptions:
     iteration reduces ‖G‖ at least this much; ``refresh_steps``: refresh the tangent at
     least this often (None: only when needed); ``secant_pairs``: L-BFGS pairs kept between
     factorisations (0: plain chord steps); ``predictor``: start each step from x0 + dt v0
-    when that is better than x0.
+    when that is better than x0; ``blocked_steps``: a step fails as soon as this many
+    Newton steps in a row were cut below :data:`BLOCKED_STEP` of their length (an element
+    about to invert blocks the direction, and the iterations would crawl to
+    ``max_iterations``: in the first pull step of a 3 cm suture, 9 iterations of 4-11 µm
+    each, about 1 s apiece; that suture took 69 → 64 factorisations with the same result,
+    and sutures of 1.5, 2 and 2.5 cm were unchanged to the last digit).
 
     ftol = 1e-6 is the static solver's tolerance (rtol 1e-6 of the gravity force): at
     16 mm^3 a step's force imbalance of 1e-6 ‖f_gravity‖ (12 nN) moves the tongue by about
@@ -105,10 +114,13 @@ class DynamicsOptions:
     line_search_steps: int = 6
     secant_pairs: int = 8
     predictor: bool = True
+    blocked_steps: int = 4
 
     def __post_init__(self) -> None:
         if not self.dt > 0 or not np.isfinite(self.dt):
             raise ValueError(f"time step must be positive, got {self.dt} s")
+        if self.blocked_steps < 1:
+            raise ValueError(f"blocked_steps must be at least 1, got {self.blocked_steps}")
 
 
 def simulate(
@@ -229,7 +241,7 @@ def simulate(
                 rn_p = force_norm(r_p)
                 if valid_p and rn_p < rn:
                     y, r, rn = y_p, r_p, rn_p
-            fresh, its = False, 0
+            fresh, its, blocked = False, 0, 0
             while rn > tol:
                 if its >= opts.max_iterations:
                     raise DynamicSolveError(
@@ -259,6 +271,13 @@ def simulate(
                     factor.reusable = False
                     continue
                 a, r_new, rn_new = step
+                blocked = blocked + 1 if a < BLOCKED_STEP else 0
+                if blocked >= opts.blocked_steps:
+                    raise DynamicSolveError(
+                        f"time step to t={t1:.4g} s is stuck: {blocked} Newton steps in a row "
+                        f"were cut below {BLOCKED_STEP:.0%} of their length, as an element was "
+                        f"about to invert (residual {rn_new:.3g} N, tolerance {tol:.3g} N)"
+                    )
                 memory.add(a * dx, r_new - r)
                 r = r_new
                 factor.reusable = rn_new <= opts.reuse_ratio * rn
