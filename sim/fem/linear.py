@@ -143,6 +143,21 @@ def _single_precision_iparm(mtype: int) -> np.ndarray:
     return iparm
 
 
+def same_pattern(pattern: tuple[np.ndarray, np.ndarray] | None, A: sp.csr_matrix) -> bool:
+    """Whether the CSR matrix A has the sparsity pattern ``pattern`` = (indptr, indices),
+    entry for entry (the same arrays, or equal ones); False for None."""
+    if pattern is None:
+        return False
+    indptr, indices = pattern
+    if indptr is A.indptr and indices is A.indices:
+        return True
+    return (
+        len(indices) == len(A.indices)
+        and np.array_equal(indptr, A.indptr)
+        and np.array_equal(indices, A.indices)
+    )
+
+
 def _pattern_key(mtype: int, single: bool, A: sp.csr_matrix) -> tuple:
     digest = hashlib.blake2b(A.indptr.tobytes(), digest_size=16)
     digest.update(A.indices.tobytes())
@@ -229,9 +244,7 @@ class _Handle:
     def factorize(self, A: sp.csr_matrix) -> bool:
         """Numeric factorisation of A (float64, sorted CSR), analysing first if the pattern is
         new; True if it did a symbolic analysis."""
-        same = self.pattern is not None and (
-            np.array_equal(self.pattern[0], A.indptr) and np.array_equal(self.pattern[1], A.indices)
-        )
+        same = same_pattern(self.pattern, A)
         analysed = False
         if not same:
             self.release()
@@ -372,11 +385,7 @@ class SparseFactor:
         pattern stays the same (every Newton matrix of one mesh): ``sp.triu`` took 46 ms
         per factorisation at 16 mm^3, the kept selection 5-9 ms."""
         cached = self._triu
-        if not (
-            cached is not None
-            and np.array_equal(cached[0], A.indptr)
-            and np.array_equal(cached[1], A.indices)
-        ):
+        if not same_pattern(None if cached is None else cached[:2], A):
             rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
             keep = A.indices >= rows
             counts = np.bincount(rows[keep], minlength=A.shape[0])

@@ -22,7 +22,12 @@ import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
 from sim.fem.equilibrium import EquilibriumSystem, force_norm, inner
-from sim.fem.linear import NotPositiveDefiniteError, SingularMatrixError, SparseFactor
+from sim.fem.linear import (
+    NotPositiveDefiniteError,
+    SingularMatrixError,
+    SparseFactor,
+    same_pattern,
+)
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
 from sim.fem.secant import SecantMemory
@@ -279,7 +284,7 @@ class NewtonShift:
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
         self.bad: float | None = None  # the largest τ that failed lately (fading)
-        self._diagonal = None  # (a matrix, its diagonal's positions) for the diagonal shift
+        self._diagonal = None  # (a pattern, its diagonal's positions) for the diagonal shift
 
     @classmethod
     def for_mesh(cls, mesh, local=None) -> NewtonShift:
@@ -301,12 +306,12 @@ class NewtonShift:
         if self.tau == 0.0:
             return K
         if D_local is not None:
-            if not _same_pattern(K, D_local):
+            if not same_pattern((D_local.indptr, D_local.indices), K):
                 return K + self.tau * D_local
             values = K.data + self.tau * D_local.data
         else:
-            if self._diagonal is None or not _same_pattern(K, self._diagonal[0]):
-                self._diagonal = (K, _diagonal_positions(K))  # kept for the next iterations
+            if self._diagonal is None or not same_pattern(self._diagonal[0], K):
+                self._diagonal = ((K.indptr, K.indices), _diagonal_positions(K))  # kept
             diagonal = self._diagonal[1]
             if diagonal is None:
                 return K + sp.diags(self.tau * np.abs(K.diagonal()), format="csr")
@@ -385,15 +390,6 @@ class NewtonShift:
             return
         last = self.floor * (0.1 if self.local is not None else 1.0)
         self.tau = new if new > 1.01 * last else 0.0
-
-
-def _same_pattern(A: sp.csr_matrix, B: sp.csr_matrix) -> bool:
-    """Whether two CSR matrices have the same sparsity pattern (entry for entry)."""
-    if A.shape != B.shape or A.nnz != B.nnz:
-        return False
-    if A.indptr is B.indptr and A.indices is B.indices:
-        return True
-    return np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
 
 
 def _diagonal_positions(K: sp.csr_matrix) -> np.ndarray | None:
