@@ -10,7 +10,13 @@ from sim.fem.assembly import (
     internal_forces,
 )
 from sim.fem.box import box_mesh
-from sim.fem.material import MooneyRivlin, blemker_stress, mooney_rivlin_stress
+from sim.fem.material import (
+    MooneyRivlin,
+    blemker_stress,
+    blemker_stress_derivative,
+    mooney_rivlin_stress,
+    mooney_rivlin_stress_derivative,
+)
 from sim.fem.model import FEModel, FibreEntries
 
 LAW = MooneyRivlin(c10=1037.0, c01=210.0, c11=150.0, c20=486.0, c02=90.0, bulk_modulus=5e4)
@@ -112,6 +118,60 @@ def test_tangent_matches_finite_differences_of_forces(with_fibres):
             K @ d.ravel(), fd.ravel(), rtol=1e-6, atol=1e-7 * np.abs(fd).max()
         )
     np.testing.assert_allclose((K - K.T).toarray(), 0.0, atol=1e-9 * abs(K).max())
+
+
+def _numpy_tangent_column(model, x, v):
+    """K v from the NumPy laws' exact directional derivatives (no differencing): the
+    derivative of the Q1-P0 internal forces of :func:`_numpy_forces` along v (N, 3)."""
+    d = model.discretization
+    hexes = model.mesh.hexes
+    F = np.einsum("ena,eqnb->eqab", x[hexes], d.grads)
+    H = np.einsum("ena,eqnb->eqab", v[hexes], d.grads)  # dF along v
+    J = np.linalg.det(F)
+    g = np.linalg.inv(F).transpose(0, 1, 3, 2)
+    gH = np.einsum("eqij,eqij->eq", g, H)
+    theta = (d.wdv * J).sum(axis=1) / d.rest_volume
+    dtheta = (d.wdv * J * gH).sum(axis=1) / d.rest_volume
+    s = model.scale
+    kappa = model.material.kappa
+    p, dp = s * kappa * (theta - 1.0), s * kappa * dtheta
+    dg = -np.einsum("eqim,eqnm,eqnk->eqik", g, H, g)  # d(F^-T) = -F^-T Hᵀ F^-T
+    dP = s[:, None, None, None] * mooney_rivlin_stress_derivative(F, H, model.material)
+    dP = dP + (dp[:, None] * J + p[:, None] * J * gH)[..., None, None] * g
+    dP = dP + (p[:, None] * J)[..., None, None] * dg
+    fib = model.fibre_entries
+    for k in range(len(fib)):
+        e = fib.element[k]
+        dP[e] += blemker_stress_derivative(
+            F[e],
+            H[e],
+            np.broadcast_to(fib.direction[k], (8, 3)),
+            np.full(8, fib.excitation[k]),
+            np.full(8, fib.sigma_max[k]),
+            model.blemker,
+        )
+    fe = np.einsum("eq,eqij,eqnj->eni", d.wdv, dP, d.grads)
+    out = np.zeros_like(x)
+    np.add.at(out, hexes, fe)
+    return out
+
+
+@pytest.mark.parametrize("amp", [0.05, 0.3])
+def test_warp_tangent_agrees_with_the_numpy_derivatives_of_every_term(amp):
+    """The kernel's closed-form 9x9 point tangents (Mooney-Rivlin with all five
+    coefficients, fibres on several branches of their curves, the pressure's geometric
+    term) against the NumPy laws' directional derivatives, column by column."""
+    model, rng = _model(seed=8)
+    ev = Evaluator(model)
+    x = _deformed(model, rng, amp=amp)
+    K = ev.tangent(x)
+    n = model.mesh.node_count
+    scale = abs(K).max()
+    for dof in range(3 * n):
+        v = np.zeros(3 * n)
+        v[dof] = 1.0
+        column = _numpy_tangent_column(model, x, v.reshape(n, 3)).ravel()
+        np.testing.assert_allclose(K[:, dof].toarray().ravel(), column, atol=1e-10 * scale)
 
 
 def test_element_forces_assemble_to_the_forces_and_follow_their_own_scale():

@@ -1,10 +1,12 @@
 """Warp kernels of the hex8 total-Lagrangian element (2x2x2 Gauss), and one launcher each.
 
-The point laws (``@wp.func``) mirror :mod:`sim.fem.material` line by line. One thread per
-element; element force vectors are atomically added to the nodal force array and element
-stiffness entries to the values of a CSR matrix whose pattern :mod:`sim.fem.assembly`
-computed once (``base[e, a, b] + stride[e, a] * i + j`` is the position of the entry for DOF
-i of local node a and DOF j of local node b; -1 skips the block).
+The point laws (``@wp.func``) mirror :mod:`sim.fem.material` line by line; the tangents
+are its directional derivatives written out as 9x9 matrices (:func:`mr_tangent`,
+:func:`fibre_tangent`). One thread per element; element force vectors are atomically added
+to the nodal force array and element stiffness entries to the values of a CSR matrix whose
+pattern :mod:`sim.fem.assembly` computed once (``base[e, a, b] + stride[e, a] * i + j`` is
+the position of the entry for DOF i of local node a and DOF j of local node b; -1 skips the
+block).
 
 Element energy (Q1-P0, one pressure per element)::
 
@@ -89,8 +91,8 @@ def mr_stress(F: wp.mat33d, g: wp.mat33d, j13: f64, m: MaterialParams):
 
 @wp.struct
 class MRPoint:
-    """The F-dependent quantities of the Mooney-Rivlin law at one point (computed once per
-    Gauss point, reused for all 24 directional derivatives)."""
+    """The F-dependent quantities of the Mooney-Rivlin law at one point, from which
+    :func:`mr_tangent` forms its 9x9 tangent."""
 
     F: wp.mat33d
     g: wp.mat33d  # F^-T
@@ -101,8 +103,6 @@ class MRPoint:
     j23: f64
     j43: f64
     dI2: wp.mat33d
-    d1: wp.mat33d  # dĪ1/dF
-    d2: wp.mat33d  # dĪ2/dF
     w1: f64  # ∂W/∂Ī1
     w2: f64  # ∂W/∂Ī2
 
@@ -121,46 +121,11 @@ def mr_point(F: wp.mat33d, m: MaterialParams):
     st.j23 = wp.pow(J, f64(-2.0) / f64(3.0))
     st.j43 = st.j23 * st.j23
     st.dI2 = f64(2.0) * (st.I1 * F - F * st.C)
-    st.d1 = st.j23 * (f64(2.0) * F - (f64(2.0) / f64(3.0)) * st.I1 * st.g)
-    st.d2 = st.j43 * (st.dI2 - (f64(4.0) / f64(3.0)) * st.I2 * st.g)
     a = st.j23 * st.I1 - f64(3.0)
     b = st.j43 * st.I2 - f64(3.0)
     st.w1 = m.c10 + m.c11 * b + f64(2.0) * m.c20 * a
     st.w2 = m.c01 + m.c11 * a + f64(2.0) * m.c02 * b
     return st
-
-
-@wp.func
-def mr_stress_derivative(st: MRPoint, j: int, gb: wp.vec3d, m: MaterialParams):
-    """dP[H] of :func:`mr_stress` for the rank-1 direction H = e_j ⊗ gb (the formula of
-    :func:`sim.fem.material.mooney_rivlin_stress_derivative` with H's products expanded)."""
-    eye = wp.identity(n=3, dtype=f64)
-    ej = eye[j]
-    H = wp.outer(ej, gb)
-    ggb = st.g * gb
-    jh = wp.dot(st.g[j], gb)
-    FH = wp.dot(st.F[j], gb)
-    dg = -wp.outer(ggb, st.g[j])
-    d2I2 = f64(2.0) * (
-        f64(2.0) * FH * st.F
-        + st.I1 * H
-        - wp.outer(ej, st.C * gb)
-        - wp.outer(st.F * gb, st.F[j])
-        - wp.outer(st.B[j], gb)
-    )
-    dd1 = -(f64(2.0) / f64(3.0)) * jh * st.d1 + st.j23 * (
-        f64(2.0) * H - (f64(4.0) / f64(3.0)) * FH * st.g - (f64(2.0) / f64(3.0)) * st.I1 * dg
-    )
-    dd2 = -(f64(4.0) / f64(3.0)) * jh * st.d2 + st.j43 * (
-        d2I2
-        - (f64(4.0) / f64(3.0)) * wp.dot(st.dI2[j], gb) * st.g
-        - (f64(4.0) / f64(3.0)) * st.I2 * dg
-    )
-    h1 = wp.dot(st.d1[j], gb)
-    h2 = wp.dot(st.d2[j], gb)
-    dw1 = f64(2.0) * m.c20 * h1 + m.c11 * h2
-    dw2 = m.c11 * h1 + f64(2.0) * m.c02 * h2
-    return dw1 * st.d1 + st.w1 * dd1 + dw2 * st.d2 + st.w2 * dd2
 
 
 @wp.func
@@ -218,96 +183,113 @@ def stretch_gradient(F: wp.mat33d, g: wp.mat33d, j13: f64, a0: wp.vec3d):
     return j13 * wp.outer(fa0 / lam, a0) - (j13 * lam / f64(3.0)) * g
 
 
-@wp.struct
-class FibrePoint:
-    """The F-dependent quantities of one fibre entry at one point."""
-
-    g: wp.mat33d
-    a: wp.vec3d  # F a0 / |F a0|
-    a0: wp.vec3d
-    lam: f64
-    j13: f64
-    lb: f64
-    dlb: wp.mat33d  # dλ̄/dF
-    f: f64
-    df: f64
-
-
 @wp.func
-def fibre_point(F: wp.mat33d, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams):
-    """The :class:`FibrePoint` of F for rest direction a0, excitation u and σmax."""
-    st = FibrePoint()
-    st.g = wp.transpose(wp.inverse(F))
-    fa0 = F * a0
-    st.lam = wp.length(fa0)
-    st.a = fa0 / st.lam
-    st.a0 = a0
-    st.j13 = wp.pow(wp.determinant(F), f64(-1.0) / f64(3.0))
-    st.lb = st.j13 * st.lam
-    st.dlb = stretch_gradient(F, st.g, st.j13, a0)
-    ff = fibre_force(st.lb, u, smax, m)
-    st.f = ff[0]
-    st.df = ff[1]
-    return st
+def mr_tangent(st: MRPoint, m: MaterialParams, s: f64, pJ: f64):
+    """The material tangent of s P_mr + pJ F^-T (the scaled Mooney-Rivlin stress and the
+    pressure's volumetric stress) as a symmetric 9x9 matrix, entry [3i+k, 3j+l] =
+    ∂P_ik/∂F_jl, in closed form (the formulas of
+    :func:`sim.fem.material.mooney_rivlin_stress_derivative` for H = e_j ⊗ e_l):
 
+        ∂²Ī1 = J^(-2/3) [2 δij δkl - 4/3 (F⊗g + g⊗F) + 4/9 I1 g⊗g + 2/3 I1 g_il g_jk]
+        ∂²Ī2 = J^(-4/3) [∂²I2 - 4/3 (g⊗∂I2 + ∂I2⊗g) + 16/9 I2 g⊗g + 4/3 I2 g_il g_jk]
+        ∂²I2 = 2 (2 F⊗F + I1 δij δkl - δij C_lk - F_il F_jk - B_ij δkl)
+        ∂(pJ g) = pJ (g⊗g - g_il g_jk)
 
-@wp.func
-def fibre_stress_derivative(st: FibrePoint, j: int, gb: wp.vec3d):
-    """dP[H] of the fibre PK1 stress f(λ̄) dλ̄/dF for H = e_j ⊗ gb."""
-    eye = wp.identity(n=3, dtype=f64)
-    jh = wp.dot(st.g[j], gb)
-    dg = -wp.outer(st.g * gb, st.g[j])
-    da = wp.dot(gb, st.a0) * (eye[j] - st.a * st.a[j]) / st.lam
-    hl = wp.dot(st.dlb[j], gb)
-    ddlb = (
-        -(jh * st.j13 / f64(3.0)) * wp.outer(st.a, st.a0)
-        + st.j13 * wp.outer(da, st.a0)
-        - (hl / f64(3.0)) * st.g
-        - (st.lb / f64(3.0)) * dg
+    plus the outer products of ∂Ī1, ∂Ī2 weighted by W's second derivatives. The outer
+    products all lie in the span of F, g = F^-T and ∂I2, so they are one 3x3 form S there.
+    (The point's matrices are copied out of the struct once: Warp loads a whole struct
+    member for each element read, which took 60 % of this function's time.)"""
+    F = st.F
+    g = st.g
+    D = st.dI2
+    C = st.C
+    B = st.B
+    w1 = s * st.w1
+    w2 = s * st.w2
+    a1 = w1 * st.j23
+    a2 = w2 * st.j43
+    third = f64(1.0) / f64(3.0)
+    c1 = wp.vec3d(f64(2.0) * st.j23, f64(-2.0) * third * st.I1 * st.j23, f64(0.0))  # ∂Ī1
+    c2 = wp.vec3d(f64(0.0), f64(-4.0) * third * st.I2 * st.j43, st.j43)  # ∂Ī2 in (F, g, ∂I2)
+    S = s * (
+        f64(2.0) * m.c20 * wp.outer(c1, c1)
+        + m.c11 * (wp.outer(c1, c2) + wp.outer(c2, c1))
+        + f64(2.0) * m.c02 * wp.outer(c2, c2)
     )
-    return (st.df * hl) * st.dlb + st.f * ddlb
-
-
-@wp.func
-def mr_stress_tangent(st: MRPoint, m: MaterialParams):
-    """The material tangent of :func:`mr_stress` as a 9x9 matrix: row 3 j + l holds
-    dP[e_j ⊗ e_l] (3x3, flattened row-major). dP[e_j ⊗ g] = Σ_l g_l dP[e_j ⊗ e_l] is linear
-    in g, so nine directional derivatives per point serve all 24 of an element's."""
-    eye = wp.identity(n=3, dtype=f64)
+    S[0, 0] = S[0, 0] + f64(4.0) * a2
+    S[0, 1] = S[0, 1] - f64(4.0) * third * a1
+    S[1, 0] = S[1, 0] - f64(4.0) * third * a1
+    S[1, 1] = S[1, 1] + f64(4.0) / f64(9.0) * st.I1 * a1 + f64(16.0) / f64(9.0) * st.I2 * a2 + pJ
+    S[1, 2] = S[1, 2] - f64(4.0) * third * a2
+    S[2, 1] = S[2, 1] - f64(4.0) * third * a2
+    alpha = f64(2.0) * a1 + f64(2.0) * st.I1 * a2  # δij δkl
+    beta = f64(2.0) * third * st.I1 * a1 + f64(4.0) * third * st.I2 * a2 - pJ  # g_il g_jk
+    gamma = f64(-2.0) * a2  # δij C_lk, F_il F_jk and B_ij δkl
     A = mat99d()
-    for j in range(3):
-        for l in range(3):
-            dP = mr_stress_derivative(st, j, eye[l], m)
-            for i in range(3):
-                for k in range(3):
-                    A[3 * j + l, 3 * i + k] = dP[i, k]
+    for r in range(9):
+        i = r // 3
+        k = r - 3 * i
+        u = S * wp.vec3d(F[i, k], g[i, k], D[i, k])
+        for c in range(r, 9):
+            j = c // 3
+            l = c - 3 * j
+            v = wp.dot(u, wp.vec3d(F[j, l], g[j, l], D[j, l]))
+            v += beta * g[i, l] * g[j, k] + gamma * F[i, l] * F[j, k]
+            if i == j:
+                v += gamma * C[l, k]
+            if k == l:
+                v += gamma * B[i, j]
+                if i == j:
+                    v += alpha
+            A[r, c] = v
+            A[c, r] = v
     return A
 
 
 @wp.func
-def fibre_stress_tangent(st: FibrePoint):
-    """:func:`fibre_stress_derivative` for the nine unit directions, as in
-    :func:`mr_stress_tangent`."""
-    eye = wp.identity(n=3, dtype=f64)
+def fibre_tangent(
+    F: wp.mat33d, g: wp.mat33d, j13: f64, a0: wp.vec3d, u: f64, smax: f64, m: MaterialParams
+):
+    """The material tangent of the fibre stress f(λ̄) ∂λ̄/∂F (rest direction a0,
+    excitation u, σmax), 9x9 as in :func:`mr_tangent`, in closed form (the formula of
+    :func:`sim.fem.material.blemker_stress_derivative`): with a = F a0/|F a0|,
+    n = a⊗a0 and ∂λ̄ = J^(-1/3) n - λ̄/3 g,
+
+        f' ∂λ̄⊗∂λ̄ + f [-J^(-1/3)/3 (g⊗n + n⊗g) + λ̄/9 g⊗g + λ̄/3 g_il g_jk
+                       + J^(-1/3)/|F a0| (δij - a_i a_j) a0_k a0_l]"""
+    fa0 = F * a0
+    lam = wp.length(fa0)
+    a = fa0 / lam
+    lb = j13 * lam
+    ff = fibre_force(lb, u, smax, m)
+    f = ff[0]
+    third = f64(1.0) / f64(3.0)
+    # the outer products in the span of n and g
+    dl = wp.vec2d(j13, -lb * third)  # ∂λ̄
+    snn = ff[1] * dl[0] * dl[0]
+    sng = ff[1] * dl[0] * dl[1] - f * j13 * third
+    sgg = ff[1] * dl[1] * dl[1] + f * lb / f64(9.0)
+    beta = f * lb * third
+    proj = f * j13 / lam
     A = mat99d()
-    for j in range(3):
-        for l in range(3):
-            dP = fibre_stress_derivative(st, j, eye[l])
-            for i in range(3):
-                for k in range(3):
-                    A[3 * j + l, 3 * i + k] = dP[i, k]
+    for r in range(9):
+        i = r // 3
+        k = r - 3 * i
+        nr = a[i] * a0[k]
+        gr = g[i, k]
+        ur = snn * nr + sng * gr
+        vr = sng * nr + sgg * gr
+        for c in range(r, 9):
+            j = c // 3
+            l = c - 3 * j
+            v = ur * a[j] * a0[l] + vr * g[j, l] + beta * g[i, l] * g[j, k]
+            pij = -a[i] * a[j]
+            if i == j:
+                pij += f64(1.0)
+            v += proj * pij * a0[k] * a0[l]
+            A[r, c] = v
+            A[c, r] = v
     return A
-
-
-@wp.func
-def tangent_direction(A: mat99d, j: int, g: wp.vec3d):
-    """dP[e_j ⊗ g] from the 9x9 tangent A of :func:`mr_stress_tangent`."""
-    dP = wp.mat33d()
-    for i in range(3):
-        for k in range(3):
-            c = 3 * i + k
-            dP[i, k] = g[0] * A[3 * j, c] + g[1] * A[3 * j + 1, c] + g[2] * A[3 * j + 2, c]
-    return dP
 
 
 @wp.struct
@@ -449,34 +431,46 @@ def tangent_kernel(
     p = s * m.kappa * (tj[0] - f64(1.0))
     if pressure.shape[0] > 0:
         p = pressure[e]  # a mixed (u, p) Newton's iterated pressure
-    # volumetric part: (sκ/V) dv⊗dv + p d²v with dv/dx_a = Σ_q w J F^-T ∇N_a
+    # volumetric part: (sκ/V) dv⊗dv + p d²v with dv/dx_a = Σ_q w J F^-T ∇N_a; the second
+    # (geometric) term is part of the point tangent, as the derivative of the stress pJ F^-T
     bv = mat83d()
     Ke = mat2424d()
     for q in range(8):
         F = gauss_F(x, h, e, q)
         w = h.wdv[e, q]
         st = mr_point(F, m)
-        # the point's whole material tangent: s A_mr + Σ_fibres A_f (dP[e_j ⊗ g] is linear
-        # in the 9x9 tangent, so the fibres join before the 24 directions)
-        A = s * mr_stress_tangent(st, m)
-        for k in range(d.start[e], d.start[e + 1]):
-            uk = d.u_scale * d.excitation[k]
-            A = A + fibre_stress_tangent(fibre_point(F, d.direction[k], uk, d.sigma_max[k], m))
-        wJ = w * wp.determinant(F)
-        sg = mat83d()
-        for a in range(8):
-            sg[a] = st.g * h.grads[e, q, a]  # spatial gradients ∇x N_a
-            bv[a] = bv[a] + wJ * sg[a]
+        J = wp.determinant(F)
+        # the point's whole material tangent: s A_mr + A_p + Σ_fibres A_f (dP[e_j ⊗ g] is
+        # linear in the 9x9 tangent, so all terms join before the 24 directions)
+        A = mr_tangent(st, m, s, p * J)
+        if d.start[e + 1] > d.start[e]:
+            j13 = wp.pow(J, f64(-1.0) / f64(3.0))
+            for k in range(d.start[e], d.start[e + 1]):
+                uk = d.u_scale * d.excitation[k]
+                A = A + fibre_tangent(F, st.g, j13, d.direction[k], uk, d.sigma_max[k], m)
+        A = w * A
+        wJ = w * J
+        g = st.g
+        G = mat83d()  # ∇N_a at this point, read once (each read of a struct's array
+        for a in range(8):  # copies the array's descriptor)
+            G[a] = h.grads[e, q, a]
+            bv[a] = bv[a] + wJ * (g * G[a])
         for b in range(8):
-            gb = h.grads[e, q, b]
+            gb = G[b]
             for j in range(3):
-                dP = w * tangent_direction(A, j, gb)
-                for a in range(b + 1):  # blocks a <= b; the tangent is symmetric
-                    col = dP * h.grads[e, q, a]
-                    for i in range(3):
-                        Ke[3 * a + i, 3 * b + j] += col[i] + (wJ * p) * (
-                            sg[a, i] * sg[b, j] - sg[b, i] * sg[a, j]
+                # dP[e_j ⊗ gb] = Σ_l gb_l ∂P/∂F_jl (written out here: a Warp function would
+                # take A by value, a copy of 81 numbers for each of the 24 directions)
+                dP = wp.mat33d()
+                for i in range(3):
+                    for k in range(3):
+                        c = 3 * i + k
+                        dP[i, k] = (
+                            gb[0] * A[3 * j, c] + gb[1] * A[3 * j + 1, c] + gb[2] * A[3 * j + 2, c]
                         )
+                for a in range(b + 1):  # blocks a <= b; the tangent is symmetric
+                    col = dP * G[a]
+                    for i in range(3):
+                        Ke[3 * a + i, 3 * b + j] += col[i]
     kv = s * m.kappa / h.vol0[e]
     for b in range(8):
         for a in range(b + 1):
