@@ -111,3 +111,46 @@ def test_a_step_whose_newton_steps_stay_blocked_fails_early(monkeypatch):
     assert len(calls) == 12
     with pytest.raises(ValueError, match="blocked_steps"):
         DynamicsOptions(blocked_steps=0)
+
+
+def test_an_indefinite_newton_matrix_is_shifted_and_the_motion_is_the_same(monkeypatch):
+    """A column pushed along its axis at about ten times its Euler load buckles; with the
+    large time step (M/dt² small) some time steps' Newton matrices are not positive definite.
+    With ``shift_indefinite`` each of them is shifted until Cholesky succeeds, so every
+    factorisation the steps use is a Cholesky one; the matrix only steers the iterations,
+    so the motion matches the unshifted run (whose indefinite matrices are factorised by
+    LDLᵀ) to the steps' tolerance."""
+    from sim.fem import linear
+    from sim.fem.loads import ConstantForces
+
+    mesh = box_mesh((10, 1, 1), (0.05, 0.005, 0.005))
+    mesh = mesh.with_fixed(nodes_on_plane(mesh, 0, 0.0))
+    model = FEModel.from_mesh(mesh)
+    end = nodes_on_plane(mesh, 0, 0.05)
+    push = np.zeros((mesh.node_count, 3))
+    push[end] = np.array([-3e-3, 0.0, 6e-5]) / len(end)  # N, with a small imperfection
+    loads = Loads(gravity_scale=0.0, forces=(ConstantForces(push),))
+    calls = []
+    factorize = linear.SparseFactor.factorize
+
+    def recorded(self, A, symmetric=None, definite=None):
+        try:
+            factorize(self, A, symmetric, definite)
+        except linear.NotPositiveDefiniteError:
+            calls.append((definite, False))
+            raise
+        calls.append((definite, True))
+
+    monkeypatch.setattr(linear.SparseFactor, "factorize", recorded)
+    runs = {}
+    for shift in (True, False):
+        calls.clear()
+        opts = DynamicsOptions(dt=0.1, shift_indefinite=shift)
+        runs[shift] = list(simulate(model, loads, duration=2.0, options=opts))
+        if shift:
+            assert (True, False) in calls  # some Newton matrices were indefinite
+            assert all(definite for definite, ok in calls if ok)  # only Cholesky ones used
+    travel = np.abs(runs[False][-1].x - mesh.nodes).max()
+    assert travel > 0.03  # it buckled: the tip moved by centimetres
+    for a, b in zip(runs[True], runs[False], strict=True):
+        np.testing.assert_allclose(a.x, b.x, atol=1e-2 * travel)

@@ -22,10 +22,12 @@ start (and, if that is not enough, uses the exact Jacobian at the current iterat
 every ``refresh_steps`` steps (a due refresh waits for the next step that needs an
 iteration). Between factorisations the steps are quasi-Newton: L-BFGS corrections of the
 held matrix from the accepted steps' secant pairs (:mod:`sim.fem.secant`; G is the
-gradient of an incremental potential, so its Jacobian is symmetric). Each step's iterations
-start from the constant-velocity predictor x0 + dt v0 when its residual is below that of
-x0 itself; with constant loads its start residual R(x0) is the last step's final one, which
-that step's line search already evaluated. The Newton matrix only steers the iterations: the
+gradient of an incremental potential, so its Jacobian is symmetric). A Newton matrix that is
+not positive definite is shifted until it is (``DynamicsOptions.shift_indefinite``), so the
+steps head downhill on that potential. Each step's iterations start from the
+constant-velocity predictor x0 + dt v0 when its residual is below that of x0 itself; with
+constant loads its start residual R(x0) is the last step's final one, which that step's line
+search already evaluated. The Newton matrix only steers the iterations: the
 physics is the same whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
@@ -43,7 +45,7 @@ import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
 from sim.fem.equilibrium import EquilibriumSystem, force_norm
-from sim.fem.linear import SingularMatrixError, SparseFactor
+from sim.fem.linear import NotPositiveDefiniteError, SingularMatrixError, SparseFactor
 from sim.fem.loads import Loads
 from sim.fem.model import FEModel
 from sim.fem.secant import SecantMemory
@@ -87,7 +89,16 @@ class DynamicsOptions:
     about to invert blocks the direction, and the iterations would crawl to
     ``max_iterations``: in the first pull step of a 3 cm suture, 9 iterations of 4-11 µm
     each, about 1 s apiece; that suture took 69 → 64 factorisations with the same result,
-    and sutures of 1.5, 2 and 2.5 cm were unchanged to the last digit).
+    and sutures of 1.5, 2 and 2.5 cm were unchanged to the last digit);
+    ``shift_indefinite``: a Newton matrix that is not positive definite is shifted until it
+    is (:func:`_factorize_shifted`), so each step heads downhill on the incremental
+    potential; without the shift it was factorised by LDLᵀ as it was, and the first steps of
+    a suture's settling (knots tightening across the wound, M/dt² small at
+    dt = 0.1 s) took Newton steps of 9-300 mm that the line search cut to a few per cent,
+    or that were no descent at all. Pardiso factorisations (failed Cholesky tests
+    included) for sutures of 1.5 / 2 / 2.5 / 3 cm at 16 mm^3: 18 / 55 / 35 / 86 without,
+    24 / 36 / 44 / 73 with (the 3 cm suture stalled twice without, once with; its gap
+    0.22 / 0.12 mm), 194 / 177 in all.
 
     ftol = 1e-6 is the static solver's tolerance (rtol 1e-6 of the gravity force): at
     16 mm^3 a step's force imbalance of 1e-6 ‖f_gravity‖ (12 nN) moves the tongue by about
@@ -115,6 +126,7 @@ class DynamicsOptions:
     secant_pairs: int = 8
     predictor: bool = True
     blocked_steps: int = 4
+    shift_indefinite: bool = True
 
     def __post_init__(self) -> None:
         if not self.dt > 0 or not np.isfinite(self.dt):
@@ -192,11 +204,15 @@ def simulate(
                 if not start_tangent:
                     start_tangent.append(system.tangent(x_start, 1.0))
                     K0, sym = start_tangent[0]
-                    factor.factorize(mass_diag + (1.0 + beta / dt) * K0, symmetric=sym)
+                    A, at = mass_diag + (1.0 + beta / dt) * K0, x_start
+                else:
+                    K0, sym0 = start_tangent[0]
+                    K, sym = system.tangent(y, 1.0)
+                    A, sym, at = mass_diag + K + (beta / dt) * K0, sym and sym0, y
+                if not (sym and opts.shift_indefinite):
+                    factor.factorize(A, symmetric=sym)
                     return
-                K0, sym0 = start_tangent[0]
-                K, sym = system.tangent(y, 1.0)
-                factor.factorize(mass_diag + K + (beta / dt) * K0, symmetric=sym and sym0)
+                _factorize_shifted(factor, A, lambda: _stress_shift(system, at))
 
             # a due refresh waits until the step needs an iteration (a settled step needs none)
             due = age is None or bool(opts.refresh_steps and age >= opts.refresh_steps)
@@ -295,6 +311,39 @@ def simulate(
             yield DynamicState(t=t, x=x, v=v, iterations=its, residual_norm=rn)
     finally:
         factor.release()
+
+
+SHIFTS = (0.3, 3.0, 30.0)
+"""The shifts τ tried, in turn, on a time step's Newton matrix that is not positive definite
+(see :func:`_factorize_shifted`)."""
+
+
+def _stress_shift(system: EquilibriumSystem, x: np.ndarray):
+    """The local stress shift at x (:meth:`EquilibriumSystem.stress_shift`), with each
+    element's pressure sκ(θ-1)."""
+    model = system.model
+    theta = system.residual(x, 1.0)[2]
+    return system.stress_shift(model.scale * model.material.kappa * (theta - 1.0))
+
+
+def _factorize_shifted(factor: SparseFactor, A, shift) -> None:
+    """Factorise a time step's symmetric Newton matrix A by Cholesky; if A is not positive
+    definite, A + τ D (D = ``shift()``, the element Laplacian weighted by each element's
+    stress, as the static solver's :class:`sim.fem.static.NewtonShift` shifts) for τ in
+    :data:`SHIFTS` until one is; if none is, A itself by LDLᵀ."""
+    try:
+        factor.factorize(A, symmetric=True, definite=True)
+        return
+    except NotPositiveDefiniteError:
+        pass
+    D = shift()
+    for tau in SHIFTS:
+        try:
+            factor.factorize(A + tau * D, symmetric=True, definite=True)
+            return
+        except NotPositiveDefiniteError:
+            continue
+    factor.factorize(A, symmetric=True, definite=False)
 
 
 def simulate_adaptive(
