@@ -224,7 +224,7 @@ def test_shift_falls_back_to_the_diagonal_where_no_stress_explains_the_indefinit
     import scipy.sparse as sp
 
     from sim.fem.linear import SparseFactor
-    from sim.fem.static import NewtonShift
+    from sim.fem.static import DIRECTION_RTOL, NewtonShift
 
     rng = np.random.default_rng(1)
     Q, _ = np.linalg.qr(rng.standard_normal((30, 30)))
@@ -236,9 +236,9 @@ def test_shift_falls_back_to_the_diagonal_where_no_stress_explains_the_indefinit
         dx = shift.direction(factor, K, True, rhs)
     assert shift.local is None and shift.tau > 0.0
     assert dx @ rhs > 0.0  # descent for the energy whose gradient is -rhs
-    np.testing.assert_allclose(
-        (K + shift.tau * sp.diags(np.abs(K.diagonal()))) @ dx, rhs, atol=1e-8
-    )
+    # the direction solves the shifted system to the Newton directions' tolerance
+    residual = (K + shift.tau * sp.diags(np.abs(K.diagonal()))) @ dx - rhs
+    assert np.linalg.norm(residual) <= DIRECTION_RTOL * np.linalg.norm(rhs)
 
 
 def test_shifted_newton_matrix_equals_the_sparse_sum_on_any_pattern():

@@ -32,6 +32,14 @@ from sim.fem.loads import Loads
 from sim.fem.model import FEModel
 from sim.fem.secant import SecantMemory
 
+DIRECTION_RTOL = 1e-4
+"""Relative residual to which a Newton direction is solved (an inexact Newton method: the
+iterations' own convergence test uses the true residual). The single-precision factor's
+first solve mostly meets it without refinement: a 16 mm^3 GGP solve at 50 % took 9 Pardiso
+solves instead of 18 at 1e-8, STY 69 instead of 138, with the same iterations,
+factorisations and equilibria (all ten element-muscle groups: 124 factorisations either
+way, tips equal to 1 µm)."""
+
 
 class StaticSolveError(RuntimeError):
     """Newton's method could not find equilibrium; ``load_factor`` is the largest load
@@ -322,7 +330,12 @@ class NewtonShift:
         return out
 
     def direction(
-        self, factor: SparseFactor, K, symmetric: bool, rhs: np.ndarray, rtol: float = 1e-8
+        self,
+        factor: SparseFactor,
+        K,
+        symmetric: bool,
+        rhs: np.ndarray,
+        rtol: float = DIRECTION_RTOL,
     ):
         """Factorise the Newton matrix of K (shifted if need be) and solve it for rhs (3N,)
         to relative residual ``rtol``."""
@@ -463,9 +476,9 @@ def newton(system, x, lam, tol, factor, opts, norms):
             except SingularMatrixError:
                 return x, False, it
         elif factor.symmetric:
-            dx = memory.apply(-r.reshape(-1), lambda q: factor.solve(q, rtol=1e-8))
+            dx = memory.apply(-r.reshape(-1), lambda q: factor.solve(q, rtol=DIRECTION_RTOL))
         else:
-            dx = factor.solve(-r.reshape(-1), rtol=1e-8)
+            dx = factor.solve(-r.reshape(-1), rtol=DIRECTION_RTOL)
         dx = dx.reshape(-1, 3)
         step = line_search(residual, x, dx, r, system.norm, opts.line_search_steps)
         if step is None:
