@@ -27,8 +27,8 @@ not positive definite is shifted until it is (``DynamicsOptions.shift_indefinite
 steps head downhill on that potential. Each step's iterations start from the
 constant-velocity predictor x0 + dt v0 when its residual is below that of x0 itself; with
 constant loads its start residual R(x0) is the last step's final one, which that step's line
-search already evaluated. The Newton matrix only steers the iterations: the
-physics is the same whichever matrix is used.
+search already evaluated. The Newton matrix only steers the iterations: the physics is the
+same whichever matrix is used.
 
 :func:`simulate` is a generator: the consumer may stop iterating at any time, or set a
 ``threading.Event`` passed as ``stop``.
@@ -93,9 +93,9 @@ class DynamicsOptions:
     ``shift_indefinite``: a Newton matrix that is not positive definite is shifted until it
     is (:func:`_factorize_shifted`), so each step heads downhill on the incremental
     potential; without the shift it was factorised by LDLᵀ as it was, and the first steps of
-    a suture's settling (knots tightening across the wound, M/dt² small at
-    dt = 0.1 s) took Newton steps of 9-300 mm that the line search cut to a few per cent,
-    or that were no descent at all. Pardiso factorisations (failed Cholesky tests
+    a suture's settling (knots tightening across the wound, M/dt² small at dt = 0.1 s) took
+    Newton steps of 9-300 mm that the line search cut to a few per cent, or that were no
+    descent at all. Pardiso factorisations (failed Cholesky tests
     included) for sutures of 1.5 / 2 / 2.5 / 3 cm at 16 mm^3: 18 / 55 / 35 / 86 without,
     24 / 36 / 44 / 73 with (the 3 cm suture stalled twice without, once with; its gap
     0.22 / 0.12 mm), 194 / 177 in all.
