@@ -263,6 +263,9 @@ def fibre_tangent(
     lb = j13 * lam
     ff = fibre_force(lb, u, smax, m)
     f = ff[0]
+    A = mat99d()
+    if f == f64(0.0) and ff[1] == f64(0.0):
+        return A  # a slack, unexcited fibre: every term is zero
     third = f64(1.0) / f64(3.0)
     # the outer products in the span of n and g
     dl = wp.vec2d(j13, -lb * third)  # ∂λ̄
@@ -271,7 +274,6 @@ def fibre_tangent(
     sgg = ff[1] * dl[1] * dl[1] + f * lb / f64(9.0)
     beta = f * lb * third
     proj = f * j13 / lam
-    A = mat99d()
     for r in range(9):
         i = r // 3
         k = r - 3 * i
