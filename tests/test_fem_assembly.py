@@ -53,19 +53,31 @@ def _numpy_forces(model, x):
     g = np.linalg.inv(F).transpose(0, 1, 3, 2)
     P = s[:, None, None, None] * mooney_rivlin_stress(F, model.material)
     P = P + (p[:, None] * J)[..., None, None] * g
+    _add_fibres(P, model, lambda e: (F[e],), blemker_stress)
+    return _nodal(model, P)
+
+
+def _add_fibres(P, model, point_args, law):
+    """Add each fibre entry's ``law(*point_args(e), a0, u, σmax, params)`` (a NumPy Blemker
+    stress or its derivative) to its element's Gauss-point values P[e] (8, 3, 3)."""
     fib = model.fibre_entries
     for k in range(len(fib)):
         e = fib.element[k]
-        P[e] += blemker_stress(
-            F[e],
+        P[e] += law(
+            *point_args(e),
             np.broadcast_to(fib.direction[k], (8, 3)),
             np.full(8, fib.excitation[k]),
             np.full(8, fib.sigma_max[k]),
             model.blemker,
         )
+
+
+def _nodal(model, P):
+    """Nodal forces (N, 3) Σ_q w P ∇N of Gauss-point stresses P (E, 8q, 3, 3)."""
+    d = model.discretization
     fe = np.einsum("eq,eqij,eqnj->eni", d.wdv, P, d.grads)
-    f = np.zeros_like(x)
-    np.add.at(f, hexes, fe)
+    f = np.zeros((model.mesh.node_count, 3))
+    np.add.at(f, model.mesh.hexes, fe)
     return f
 
 
@@ -139,21 +151,8 @@ def _numpy_tangent_column(model, x, v):
     dP = s[:, None, None, None] * mooney_rivlin_stress_derivative(F, H, model.material)
     dP = dP + (dp[:, None] * J + p[:, None] * J * gH)[..., None, None] * g
     dP = dP + (p[:, None] * J)[..., None, None] * dg
-    fib = model.fibre_entries
-    for k in range(len(fib)):
-        e = fib.element[k]
-        dP[e] += blemker_stress_derivative(
-            F[e],
-            H[e],
-            np.broadcast_to(fib.direction[k], (8, 3)),
-            np.full(8, fib.excitation[k]),
-            np.full(8, fib.sigma_max[k]),
-            model.blemker,
-        )
-    fe = np.einsum("eq,eqij,eqnj->eni", d.wdv, dP, d.grads)
-    out = np.zeros_like(x)
-    np.add.at(out, hexes, fe)
-    return out
+    _add_fibres(dP, model, lambda e: (F[e], H[e]), blemker_stress_derivative)
+    return _nodal(model, dP)
 
 
 @pytest.mark.parametrize("amp", [0.05, 0.3])
