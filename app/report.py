@@ -112,15 +112,64 @@ def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | No
     return _png(fig)
 
 
+#: results.csv's columns after maneuver and variant: the travelled distance, its parts along
+#: and off the maneuver's direction, and the final tip position (all mm)
+CSV_QUANTITIES = (
+    "travelled_distance_mm",
+    "along_direction_mm",
+    "off_direction_mm",
+    "tip_x_mm",
+    "tip_y_mm",
+    "tip_z_mm",
+)
+
+
+def _travel_row(travel: Mapping | None) -> list[str]:
+    """The along, off and tip columns of one maneuver and variant (empty without details)."""
+    if not travel:
+        return [""] * (len(CSV_QUANTITIES) - 1)
+    parts = [travel["along_direction_mm"], travel["off_direction_mm"], *travel["tip_mm"]]
+    return [f"{v:.4f}" for v in parts]
+
+
 def results_csv(results: Mapping) -> str:
-    """One row per maneuver and variant: travelled distance (mm) and final tip position (mm)."""
+    """One row per maneuver and variant: travelled distance, its parts along and off the
+    maneuver's direction and the final tip position, mm (the last four from
+    ``results["travel"]``, left empty where it has no entry)."""
     out = io.StringIO()
     writer = csv.writer(out)
-    writer.writerow(["maneuver", "variant", "travelled_distance_mm"])
+    writer.writerow(["maneuver", "variant", *CSV_QUANTITIES])
+    travel = results.get("travel", {})
     for maneuver, per_variant in results["maneuvers"].items():
         for variant, distance in per_variant.items():
-            writer.writerow([maneuver, variant, f"{distance:.4f}"])
+            detail = travel.get(maneuver, {}).get(variant)
+            writer.writerow([maneuver, variant, f"{distance:.4f}", *_travel_row(detail)])
     return out.getvalue()
+
+
+def _direction_tables(results: Mapping, variants: list[str]) -> str:
+    """Two tables of the tip's travel split along and off each maneuver's direction (mm),
+    or nothing when ``results`` has no ``travel`` details."""
+    travel = results.get("travel")
+    if not travel:
+        return ""
+    html_parts = []
+    for key, title in (
+        ("along_direction_mm", "Reach along the maneuver's direction (mm)"),
+        ("off_direction_mm", "Deviation off the maneuver's direction (mm)"),
+    ):
+        rows = [
+            [m] + [f"{travel[m][v][key]:.1f}" if v in travel[m] else "" for v in variants]
+            for m in travel
+        ]
+        html_parts.append(f"<h2>{title}</h2>\n{_table(rows, ['maneuver'] + variants)}")
+    return (
+        "\n".join(html_parts)
+        + '\n<p class="note">The travelled distance is the length of the tip\'s displacement'
+        " from its own rest position. Its part along the maneuver's direction is the reach; "
+        "the part off it is a deviation: a tip that moves crooked can travel further than one "
+        "that moves straight and still reach less far.</p>"
+    )
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:
@@ -172,6 +221,7 @@ method after Voskuilen et al. 2019.</p>
 {figures}
 <h2>Tongue-tip travelled distance (mm)</h2>
 {_table(travel_rows, ["maneuver"] + variants)}
+{_direction_tables(results, variants)}
 <h2>Left-right asymmetry (mm)</h2>
 {_table(asym_rows, ["variant", "left", "right", "left - right"])}
 <h2>Checks</h2>

@@ -122,7 +122,9 @@ class ActivationPattern:
 class TipTravel:
     """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m, ``distance`` m between
     them (the travelled distance), ``along`` m: its component along the maneuver's direction
-    (the pre-op target's), Newton ``iterations`` of the forward solve."""
+    (the pre-op target's, negative when the tip went the other way), Newton ``iterations``
+    of the forward solve. :attr:`off` is the rest, the tip's deviation from that direction:
+    a travelled distance can grow while the reach along the direction shrinks."""
 
     maneuver: str
     variant: str
@@ -131,6 +133,12 @@ class TipTravel:
     distance: float
     along: float
     iterations: int
+
+    @property
+    def off(self) -> float:
+        """Distance of the tip from the line through its rest position along the maneuver's
+        direction, m: sqrt(distance² - along²)."""
+        return float(np.sqrt(max(self.distance**2 - self.along**2, 0.0)))
 
     @staticmethod
     def of(pattern: ActivationPattern, variant: str, rest_tip, tip, iterations: int) -> TipTravel:
@@ -148,6 +156,7 @@ class TipTravel:
             "tip_mm": (self.tip / MM).tolist(),
             "travelled_distance_mm": float(self.distance / MM),
             "along_direction_mm": float(self.along / MM),
+            "off_direction_mm": float(self.off / MM),
             "iterations": int(self.iterations),
         }
 
@@ -179,6 +188,11 @@ class ManeuverResult:
         return {
             m: {v: float(self.distance(m, v) / MM) for v in self.variants} for m in self.maneuvers
         }
+
+    def reach_mm(self) -> dict[str, dict[str, float]]:
+        """maneuver -> variant -> the travel's part along the maneuver's direction, mm."""
+        along = {(t.maneuver, t.variant): t.along for t in self.travel}
+        return {m: {v: float(along[m, v] / MM) for v in self.variants} for m in self.maneuvers}
 
     def to_json(self) -> dict:
         return {

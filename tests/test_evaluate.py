@@ -153,6 +153,25 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
     np.testing.assert_allclose(model.tip_position(again.x), model.tip_position(x), atol=1e-7)
 
 
+def test_tip_travel_splits_into_reach_along_and_deviation_off_the_direction():
+    from sim.maneuvers import ActivationPattern, TipTravel
+
+    rest = np.array([0.05, 0.0, 0.09])
+    pattern = ActivationPattern(
+        "forward", {}, rest, rest + [-8e-3, 0, 0], rest + [-8e-3, 0, 0], 0.0, "reached", 0, 0.0
+    )
+    straight = TipTravel.of(pattern, "v", rest, rest + [-5e-3, 0, 0], 1)
+    np.testing.assert_allclose([straight.along, straight.off], [5e-3, 0.0], atol=1e-15)
+    sideways = TipTravel.of(pattern, "v", rest, rest + [0, 3e-3, -4e-3], 1)
+    np.testing.assert_allclose([sideways.distance, sideways.along, sideways.off], [5e-3, 0, 5e-3])
+    back = TipTravel.of(pattern, "v", rest, rest + [2e-3, 1e-3, 0], 1)  # the other way
+    np.testing.assert_allclose([back.along, back.off], [-2e-3, 1e-3], atol=1e-15)
+    # measured from the variant's own rest tip, not the pre-op one
+    moved = TipTravel.of(pattern, "v", rest + [1e-3, 2e-3, 0], rest + [-2e-3, 6e-3, 0], 1)
+    np.testing.assert_allclose([moved.along, moved.off], [3e-3, 4e-3], atol=1e-15)
+    assert moved.to_json()["off_direction_mm"] == pytest.approx(4.0)
+
+
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
     from app.cli import main
@@ -192,6 +211,18 @@ def test_evaluate_travelled_distances(evaluated):
         assert inv["status"] == "reached", (name, inv)
     assert set(results["asymmetry"]) == {"preop", *PAPER_VARIANTS}
     np.testing.assert_allclose(results["asymmetry"]["preop"]["left_minus_right_mm"], 0.0, atol=0.2)
+    for name, row in results["travel"].items():
+        for variant, t in row.items():
+            # the reach along the direction and the deviation off it make up the distance
+            np.testing.assert_allclose(
+                np.hypot(t["along_direction_mm"], t["off_direction_mm"]),
+                man[name][variant],
+                rtol=1e-9,
+            )
+            assert t["along_direction_mm"] > 0, (name, variant, t)
+        # the pre-op tip goes where the inverse sent it: no deviation beyond its residual
+        inv = results["inverse"][name]
+        assert row["preop"]["off_direction_mm"] <= inv["residual_mm"] + 1e-6, (name, row)
 
 
 @pytest.mark.xfail(
@@ -232,10 +263,21 @@ def test_evaluate_writes_report_csv_and_meshes(evaluated):
     assert r["software_version"] in page and "14mm_x24" in page
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
     assert len(rows) == 6 * 8
-    got = {(row["maneuver"], row["variant"]): float(row["travelled_distance_mm"]) for row in rows}
+    got = {(row["maneuver"], row["variant"]): row for row in rows}
+    left = got[("left", "14mm_x24")]
     np.testing.assert_allclose(
-        got[("left", "14mm_x24")], r["maneuvers"]["left"]["14mm_x24"], atol=1e-4
+        float(left["travelled_distance_mm"]), r["maneuvers"]["left"]["14mm_x24"], atol=1e-4
     )
+    detail = r["travel"]["left"]["14mm_x24"]
+    np.testing.assert_allclose(
+        [float(left[k]) for k in ("along_direction_mm", "off_direction_mm")],
+        [detail["along_direction_mm"], detail["off_direction_mm"]],
+        atol=1e-4,
+    )
+    np.testing.assert_allclose(
+        [float(left[f"tip_{a}_mm"]) for a in "xyz"], detail["tip_mm"], atol=1e-4
+    )
+    assert "Reach along the maneuver" in page and "Deviation off the maneuver" in page
     post = trimesh.load(out / "meshes" / "postop_surface.stl", force="mesh")
     assert post.is_watertight
     # files are in millimetres

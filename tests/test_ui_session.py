@@ -308,9 +308,10 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
     assert image.reshape(-1, 3).std(axis=0).min() > 10  # bars, not a blank image
     rows = [r for r in p.table.content.splitlines() if r.startswith("| left")]
-    assert len(rows) == 1
-    shown = [float(c) for c in rows[0].strip("|").split("|")[1:]]
+    assert len(rows) == 2  # the travelled distance, then its reach along the direction
+    shown, reach = ([float(c) for c in row.strip("|").split("|")[1:]] for row in rows)
     np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
+    assert np.all(np.asarray(reach) <= np.asarray(shown) + 0.1) and min(reach) > 0
     assert p.run_maneuvers.disabled  # done: undo to run them again
     assert not notes, notes
 

@@ -90,6 +90,7 @@ def compute(inputs: dict, previous: dict, progress):
 def summarize(result) -> dict:
     return {
         "travelled_distance_mm": result.distances_mm(),
+        "reach_along_direction_mm": result.reach_mm(),
         "asymmetry": result.to_json()["asymmetry"],
         "inverse": {
             p.maneuver: {"residual_mm": float(p.residual / MM), "status": p.status}

@@ -711,7 +711,12 @@ class TabView:
         distances = result.distances_mm()
         p.chart.image = png_pixels(travel_chart_png(distances))
         p.chart.visible = True
-        p.table.content = travel_table(distances)
+        p.table.content = "\n\n".join(
+            [
+                travel_table(distances),
+                travel_table(result.reach_mm(), "Reach along the maneuver's direction, mm"),
+            ]
+        )
 
     def clear_maneuvers(self, inputs: dict) -> None:
         self.panel.chart.visible = False
@@ -1023,9 +1028,12 @@ def readable_error(job: dict) -> str:
     return error
 
 
-def travel_table(distances: dict[str, dict[str, float]]) -> str:
-    """A markdown table of the travelled distance (mm) per maneuver (rows) and model
-    variant (columns)."""
+def travel_table(
+    distances: dict[str, dict[str, float]],
+    title: str = "Travelled distance of the tongue tip, mm",
+) -> str:
+    """A markdown table of the travelled distance (or another value, mm) per maneuver (rows)
+    and model variant (columns)."""
     variants = list(next(iter(distances.values()))) if distances else []
     head = "| maneuver | " + " | ".join(variants) + " |"
     rule = "|---" * (len(variants) + 1) + "|"
@@ -1033,7 +1041,7 @@ def travel_table(distances: dict[str, dict[str, float]]) -> str:
         f"| {m} | " + " | ".join(f"{d[v]:.1f}" for v in variants) + " |"
         for m, d in distances.items()
     ]
-    return "\n".join(["Travelled distance of the tongue tip, mm", "", head, rule, *rows])
+    return "\n".join([title, "", head, rule, *rows])
 
 
 def png_pixels(png: bytes) -> np.ndarray:
