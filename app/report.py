@@ -134,7 +134,7 @@ def _travel_row(travel: Mapping | None) -> list[str]:
 
 def results_csv(results: Mapping) -> str:
     """One row per maneuver and variant: travelled distance, its parts along and off the
-    maneuver's direction and the final tip position, mm (the last four from
+    maneuver's direction and the final tip position, mm (the last five from
     ``results["travel"]``, left empty where it has no entry)."""
     out = io.StringIO()
     writer = csv.writer(out)
