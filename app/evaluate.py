@@ -90,6 +90,8 @@ def with_element_volume(case: Mapping, element_volume_mm3: float) -> dict:
     ``element_volume_mm3``."""
     if not (isinstance(element_volume_mm3, int | float) and element_volume_mm3 > 0):
         raise ValueError(f"element volume must be positive, got {element_volume_mm3!r} mm^3")
+    if not isinstance(case, Mapping):
+        raise ValueError("a case file must be a JSON object")
     out = copy.deepcopy(dict(case))
     for step in out.get("steps", []):
         if isinstance(step, dict) and step.get("step") in ("preop", "resection", "postop"):
@@ -165,6 +167,18 @@ def _cm3(v: float) -> float:
     return float(v / CM3)
 
 
+def warnings_of(values: Mapping[str, Any]) -> list[str]:
+    """What to check before trusting a plan's prediction (``results.json``'s ``warnings``):
+    the suture's (:func:`app.steps.suture.warnings_of`) and the maneuvers'
+    (:func:`app.steps.maneuvers.warnings_of`)."""
+    from app.steps import maneuvers as maneuvers_step
+    from app.steps import suture as suture_step
+
+    return suture_step.warnings_of(values["suture"]) + maneuvers_step.warnings_of(
+        values["maneuvers"]
+    )
+
+
 def results_of(
     name: str, steps: tuple[tuple[str, dict], ...], values: Mapping[str, Any], stages: Mapping
 ) -> dict:
@@ -195,6 +209,7 @@ def results_of(
         "software_version": __version__,
         "element_volume_mm3": float(preop.voxel.element_volume / MM3),
         "plan": [{"step": s, "inputs": i} for s, i in steps],
+        "warnings": warnings_of(values),
         "stages": {k: float(v) for k, v in stages.items()},
         "resection": {
             "original_volume_cm3": _cm3(resection.original_volume),

@@ -172,6 +172,14 @@ def _direction_tables(results: Mapping, variants: list[str]) -> str:
     )
 
 
+def _warnings_html(warnings: list[str]) -> str:
+    """A box listing what to check in this prediction, or nothing."""
+    if not warnings:
+        return ""
+    items = "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
+    return f'<div class="warnings"><b>Check before use:</b><ul>{items}</ul></div>'
+
+
 def _table(rows: list[list[str]], header: list[str]) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "".join(
@@ -218,6 +226,7 @@ def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
 {results.get("element_volume_mm3", "")} mm&sup3;. A biomechanical prediction to support
 counselling, not a measurement. Model: Buchaillard et al. 2009 tongue (ArtiSynth Models),
 method after Voskuilen et al. 2019.</p>
+{_warnings_html(results.get("warnings", []))}
 {figures}
 <h2>Tongue-tip travelled distance (mm)</h2>
 {_table(travel_rows, ["maneuver"] + variants)}

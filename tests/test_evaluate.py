@@ -72,6 +72,76 @@ def test_element_volume_override_and_bad_cases():
     broken["steps"][-1]["inputs"]["fibrosis_variants"][0]["factor"] = 0.5
     with pytest.raises(ValueError, match="fibrosis_variants"):
         evaluate_case(broken)
+    with pytest.raises(ValueError, match="must be a JSON object"):
+        with_element_volume([1, 2], COARSE_MM3)
+
+
+def _refused_before_any_step(case, match):
+    """evaluate_case rejects the case while validating it: no step runs."""
+    ran = []
+    with pytest.raises(ValueError, match=match):
+        evaluate_case(case, progress=lambda f, m="", frame=None: ran.append(m))
+    assert ran == [], ran
+
+
+def test_bad_maneuver_inputs_are_refused_before_the_surgery_runs():
+    case = load_case(CASE_PATH)
+    man = case["steps"][-1]["inputs"]
+    for edit, match in (
+        (lambda m: m["maneuvers"][1].update(name="forward"), "maneuver names repeat"),
+        (lambda m: m["maneuvers"][0].update(tip_displacement_mm=[0, 0, 0]), "not be zero"),
+        (lambda m: m["fibrosis_variants"].append(dict(m["fibrosis_variants"][0])), "repeat"),
+        (lambda m: m["fibrosis_variants"][0].update(extent_mm=float("nan")), "extent_mm: nan"),
+        (lambda m: m.update(inverse_tolerance_mm=float("inf")), "inverse_tolerance_mm: inf"),
+    ):
+        bad = copy.deepcopy(case)
+        edit(bad["steps"][-1]["inputs"])
+        _refused_before_any_step(bad, match)
+    assert case["steps"][-1]["inputs"] == man  # the edits were on copies
+    nan_point = copy.deepcopy(case)
+    nan_point["steps"][1]["inputs"]["points_mm"][3][1] = float("nan")
+    _refused_before_any_step(nan_point, "points_mm/3/1: nan is not a finite number")
+
+
+def test_evaluate_command_refuses_bad_output_folders_and_case_files(tmp_path, capsys):
+    from app.cli import main
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert main(["evaluate", str(CASE_PATH), "--out", str(a_file), "--quiet"]) != 0
+    assert "is a file, not a folder" in capsys.readouterr().err
+    not_object = tmp_path / "list.json"
+    not_object.write_text("[1, 2]")
+    args = ["evaluate", str(not_object), "--out", str(tmp_path / "o"), "--element-volume", "141"]
+    assert main(args) != 0
+    assert "must be a JSON object" in capsys.readouterr().err
+    args = ["evaluate", str(CASE_PATH), "--out", str(tmp_path / "o"), "--element-volume", "inf"]
+    assert main(args) != 0
+    assert "--element-volume must be a positive number" in capsys.readouterr().err
+
+
+def test_warnings_name_an_open_wound_a_self_intersecting_suture_and_a_missed_target():
+    from types import SimpleNamespace
+
+    from app.steps import maneuvers as maneuvers_step
+    from app.steps import suture as suture_step
+    from sim.maneuvers import ActivationPattern
+
+    good = SimpleNamespace(max_gap_m=0.3e-3, self_intersections=0)
+    assert suture_step.warnings_of(good) == []
+    bad = SimpleNamespace(max_gap_m=2.5e-3, self_intersections=7)
+    gap, crossing = suture_step.warnings_of(bad)
+    assert "2.5 mm apart" in gap and "7 triangle pairs" in crossing
+
+    def pattern(name, status, residual):
+        z = np.zeros(3)
+        return ActivationPattern(name, {}, z, z, z, residual, status, 3, 0.0)
+
+    result = SimpleNamespace(
+        patterns=(pattern("up", "reached", 0.05e-3), pattern("down", "unreachable", 4.2e-3))
+    )
+    (missed,) = maneuvers_step.warnings_of(result)
+    assert "'down'" in missed and "unreachable" in missed and "4.2 mm short" in missed
 
 
 def test_maneuver_and_variant_values():
@@ -241,6 +311,7 @@ def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_where_fibrosis_helps(eval
 
 def test_evaluate_surgery_checks(evaluated):
     _, r = evaluated
+    assert r["warnings"] == []  # the wound closes, no crossing, every target reached
     for stage in ("preop", "resection", "suture", "postop", "maneuvers"):
         assert r["stages"][stage] > 0
     assert r["resection"]["surface_watertight"]

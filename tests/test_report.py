@@ -83,6 +83,14 @@ def test_html_is_self_contained():
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_page_lists_warnings_only_when_there_are_some():
+    results = _results()
+    assert 'class="warnings"' not in render_html(results, {})
+    results["warnings"] = ["maneuver 'up': the pre-op tongue does not reach its target <x>"]
+    page = render_html(results, {})
+    assert 'class="warnings"' in page and "does not reach its target &lt;x&gt;" in page
+
+
 def test_charts_can_be_drawn_from_several_threads_at_once():
     from concurrent.futures import ThreadPoolExecutor
 

@@ -4,8 +4,10 @@ results.csv and the meshes (STL, mm) into DIR (:mod:`app.evaluate`)."""
 
 from __future__ import annotations
 
+import math
 import sys
 import time
+from pathlib import Path
 
 
 def add_parser(sub) -> None:
@@ -58,11 +60,22 @@ class TerminalProgress:
 
 
 def run(args) -> int:
-    from app.evaluate import evaluate_case, load_case, write_outputs
+    from app.evaluate import evaluate_case, load_case, warnings_of, write_outputs
 
-    if args.element_volume is not None and not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    if args.element_volume is not None and not (
+        math.isfinite(args.element_volume) and args.element_volume > 0
+    ):
+        raise ValueError(
+            f"--element-volume must be a positive number, got {args.element_volume} mm^3"
+        )
     case = load_case(args.case)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {args.out!r} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)  # fails now, not after the whole evaluation
+    except OSError as exc:
+        raise ValueError(f"--out {args.out!r}: cannot make the folder ({exc.strerror})") from None
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
     try:
         evaluation = evaluate_case(case, args.element_volume, progress)
@@ -84,5 +97,7 @@ def run(args) -> int:
     print("    " + " " * 11 + "".join(f"{v:>{width + 1}}" for v in man.variants))
     for m, row in distances.items():
         print(f"    {m:<11}" + "".join(f"{row[v]:>{width + 1}.1f}" for v in man.variants))
+    for warning in warnings_of(evaluation.values):
+        print(f"  warning: {warning}", file=sys.stderr)
     print(f"  report: {paths['report.html']}")
     return 0

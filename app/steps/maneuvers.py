@@ -81,14 +81,39 @@ INPUT_SCHEMA = {
 }
 
 
+def check(inputs: dict) -> None:
+    """The maneuvers and fibrosis variants as the simulation will take them: at least one
+    maneuver, no two of one name, no zero target, no two variants of one name."""
+    from app.evaluate import maneuvers_of
+    from sim.maneuvers import ManeuverError, check_maneuvers
+
+    maneuvers, variants = maneuvers_of(inputs)
+    check_maneuvers(maneuvers)
+    names = [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names[1:])}")
+
+
 def compute(inputs: dict, previous: dict, progress):
     from app.evaluate import compute_maneuvers
 
     return compute_maneuvers(inputs, previous, progress)
 
 
+def warnings_of(result) -> list[str]:
+    """One line per maneuver whose target the pre-op model does not reach: its travelled
+    distances are those of the closest excitations found."""
+    return [
+        f"maneuver '{p.maneuver}': the pre-op tongue does not reach its target ({p.status}, "
+        f"{p.residual / MM:.1f} mm short); its distances are for the nearest it gets"
+        for p in result.patterns
+        if p.status != "reached"
+    ]
+
+
 def summarize(result) -> dict:
     return {
+        "warnings": warnings_of(result),
         "travelled_distance_mm": result.distances_mm(),
         "reach_along_direction_mm": result.reach_mm(),
         "asymmetry": result.to_json()["asymmetry"],

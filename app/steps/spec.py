@@ -8,12 +8,15 @@ frozen dataclass of meshes, SI units) and may call ``progress(fraction, message,
 (see :mod:`app.worker`). It must be deterministic: values are not stored, they are recomputed
 from the recorded inputs after a restart. Invalid inputs raise ``ValueError`` with a message
 that names the problem. ``summarize(value)`` gives the small JSON result that is stored with
-the step and reported in the state (millimetres, keys with unit suffixes).
+the step and reported in the state (millimetres, keys with unit suffixes). An optional
+``check(inputs)`` raises ``ValueError`` for what the schema cannot say (e.g. two maneuvers of
+one name), so that a plan fails when it is given, not steps later.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -57,16 +60,25 @@ class StepSpec:
     compute: Callable[[dict, Mapping[str, Any], Callable], Any]
     summarize: Callable[[Any], dict]
     artifacts: tuple[Artifact, ...] = ()
+    check: Callable[[dict], None] | None = None
 
     def artifact(self, name: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.name == name), None)
 
     def normalize(self, inputs: Any) -> dict:
         """Validated inputs with defaults filled in; raises ``ValueError`` naming the first
-        problem (wrong type, missing field, out of range, unknown field)."""
+        problem (wrong type, missing field, out of range, unknown field, a number that is
+        NaN or infinite, or what the step's own ``check`` finds, e.g. two maneuvers of one
+        name), before any computation."""
         if not isinstance(inputs, dict):
             raise ValueError(
                 f"inputs of step '{self.name}' must be a JSON object, got {_json_type(inputs)}"
+            )
+        bad = _non_finite(inputs)
+        if bad is not None:  # NaN passes every schema bound (it fails every comparison)
+            where, value = bad
+            raise ValueError(
+                f"inputs of step '{self.name}': {where}: {value} is not a finite number"
             )
         validator = jsonschema.Draft202012Validator(self.input_schema)
         error = jsonschema.exceptions.best_match(validator.iter_errors(inputs))
@@ -77,6 +89,11 @@ class StepSpec:
         for key, prop in self.input_schema.get("properties", {}).items():
             if key not in out and "default" in prop:
                 out[key] = copy.deepcopy(prop["default"])
+        if self.check is not None:
+            try:
+                self.check(out)
+            except ValueError as exc:
+                raise ValueError(f"inputs of step '{self.name}': {exc}") from None
         return out
 
 
@@ -86,7 +103,7 @@ def module_step(
     """The :class:`StepSpec` of a step module, built at its end as
     ``STEP = module_step(__name__, title, heavy=...)``: the step is named after the module
     (``app.steps.<name>``, as :func:`app.steps.registry` finds it) and takes the module's
-    ``INPUT_SCHEMA``, ``compute`` and ``summarize``."""
+    ``INPUT_SCHEMA``, ``compute``, ``summarize`` and, if it has one, ``check``."""
     module = sys.modules[module_name]
     return StepSpec(
         name=module_name.rpartition(".")[2],
@@ -96,7 +113,26 @@ def module_step(
         compute=module.compute,
         summarize=module.summarize,
         artifacts=artifacts,
+        check=getattr(module, "check", None),
     )
+
+
+def _non_finite(value: Any, where: str = "") -> tuple[str, float] | None:
+    """(path, value) of the first NaN or infinite number in a JSON value, or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return where or "(inputs)", value
+    items = (
+        value.items()
+        if isinstance(value, dict)
+        else enumerate(value)
+        if isinstance(value, list)
+        else ()
+    )
+    for key, item in items:
+        found = _non_finite(item, f"{where}/{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
 
 
 def _json_type(value: Any) -> str:

@@ -134,9 +134,34 @@ def sutured_surface(result) -> trimesh.Trimesh:
     return trimesh.Trimesh(result.vertices, result.faces, process=False)
 
 
+#: a gap (mm) across the suture line, before the hole is closed, above which the summary warns
+GAP_WARNING_MM = 1.0
+
+
+def warnings_of(result) -> list[str]:
+    """What a surgeon should check in a suture result: edges left far apart (the closure
+    bridges them) or a sutured surface that intersects itself (the post-op model is still
+    built from it)."""
+    out = []
+    gap = result.max_gap_m / MM
+    if gap > GAP_WARNING_MM:
+        out.append(
+            f"the wound edges stay up to {gap:.1f} mm apart before the hole is closed: raise "
+            "the pull force or make the resection volume smaller"
+        )
+    if result.self_intersections:
+        out.append(
+            f"the sutured surface intersects itself ({result.self_intersections} triangle "
+            "pairs), and the post-op model is built from it: try a finer element size or a "
+            "smaller resection volume"
+        )
+    return out
+
+
 def summarize(result) -> dict:
     surface = sutured_surface(result)
     return {
+        "warnings": warnings_of(result),
         "max_gap_mm": float(result.max_gap_m / MM),
         "self_intersections": int(result.self_intersections),
         "watertight": bool(surface.is_watertight),

@@ -32,6 +32,8 @@ import numpy as np
 import viser
 
 from app.session import Session, SessionError, SessionManager
+from app.steps.maneuvers import warnings_of as maneuver_warnings
+from app.steps.suture import warnings_of as suture_warnings
 from app.ui import scene as draw
 from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
 from app.ui.painter import Painter
@@ -145,6 +147,13 @@ class TabView:
             color="red" if error else "blue",
             auto_close_seconds=12.0 if error else 5.0,
         )
+
+    def warn(self, title: str, warnings: list[str]) -> None:
+        """A notification listing what to check in a result (kept up longer than news)."""
+        if warnings:
+            self.client.add_notification(
+                title, "\n".join(warnings), color="yellow", auto_close_seconds=30.0
+            )
 
     def _report_error(self, exc: BaseException) -> None:
         log.error("UI task failed", exc_info=exc)
@@ -656,10 +665,12 @@ class TabView:
             self.scene.add_frame("/postop/sutured", show_axes=False)
             draw.draw_surface(self.scene, "/postop/sutured/tongue", result.vertices, result.faces)
             self._apply_opacity()
+        warnings = suture_warnings(result)
         p.outcome_info.content = (
             f"Sutured with {result.knot_count} knots; largest gap before closing "
             f"{result.max_gap_m / MM:.2f} mm; closed volume {result.volume / MM**3:.0f} mm³."
-        )
+        ) + "".join(f"\n\n**Check:** {w}." for w in warnings)
+        self.warn("Check the suture", warnings)
 
     def clear_suture(self, inputs: dict) -> None:
         self.scene.remove_by_name("/postop/sutured")
@@ -711,12 +722,15 @@ class TabView:
         distances = result.distances_mm()
         p.chart.image = png_pixels(travel_chart_png(distances))
         p.chart.visible = True
+        warnings = maneuver_warnings(result)
         p.table.content = "\n\n".join(
             [
                 travel_table(distances),
                 travel_table(result.reach_mm(), "Reach along the maneuver's direction, mm"),
+                *(f"**Check:** {w}." for w in warnings),
             ]
         )
+        self.warn("Check the maneuvers", warnings)
 
     def clear_maneuvers(self, inputs: dict) -> None:
         self.panel.chart.visible = False
