@@ -204,6 +204,7 @@ def results_of(
             "volume_cm3": _cm3(model.fibrosis_count * postop.voxel.element_volume),
         }
     man_json = man.to_json()
+    side = resected_side(inputs["delineation"]["points_mm"])
     return {
         "case": name,
         "software_version": __version__,
@@ -238,7 +239,8 @@ def results_of(
         "variants": man_json["variants"],
         "inverse": man_json["patterns"],
         "travel": man_json["travel"],
-        "paper_comparison": paper_comparison(man_json["maneuvers"]),
+        "resected_side": side,
+        "paper_comparison": paper_comparison(man_json["maneuvers"], side),
     }
 
 
@@ -391,11 +393,21 @@ def _variant_key(name: str) -> tuple[float, float] | None:
     return float(extent), float(factor)
 
 
-def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]]) -> dict:
+def resected_side(points_mm) -> str:
+    """``"right"`` or ``"left"``: the side of the delineation (its mean y; y > 0 is the
+    patient's right, the side of the ``_R`` muscles)."""
+    return "right" if float(np.mean(np.asarray(points_mm, dtype=float)[:, 1])) > 0 else "left"
+
+
+def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]], side: str = "right") -> dict:
     """Which of the paper's qualitative findings (Patient case, Figure 10) the travelled
     distances (maneuver -> variant -> mm) reproduce, with the numbers: ``loss_percent``
     (maneuver -> variant -> % lost against the pre-op model) and ``findings`` (a list of
-    ``{finding, reproduced, numbers}``)."""
+    ``{finding, reproduced, numbers}``). ``side``: the resected side (the paper's patient's
+    was the right); the findings about the contralateral side are mirrored for a left one."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    contra = "left" if side == "right" else "right"
     man = {m: dict(row) for m, row in distances_mm.items()}
     fib = sorted({k for row in man.values() for v in row if (k := _variant_key(v))})
     name = {k: f"{k[0]:g}mm_x{k[1]:g}" for k in fib}
@@ -436,54 +448,56 @@ def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]]) -> dict:
         ranked = sorted(mean_loss, key=mean_loss.get, reverse=True)
         findings.append(
             {
-                "finding": "the left (contralateral) and downward protrusion are the most affected",
-                "reproduced": set(ranked[:2]) == {"left", "down"},
+                "finding": f"the {contra} (contralateral) and downward protrusion are the most "
+                "affected",
+                "reproduced": set(ranked[:2]) == {contra, "down"},
                 "numbers": "mean loss over the fibrosis variants: "
                 + ", ".join(f"{m} {mean_loss[m]:.0f}%" for m in ranked),
             }
         )
-    if "left" in man and "right" in man and "postop" in man["left"]:
-        lr = {v: man["left"][v] - man["right"][v] for v in man["left"] if v in man["right"]}
+    if contra in man and side in man and "postop" in man[contra]:
+        # contralateral minus resected side: > 0 where the resected side is the shorter
+        cs = {v: man[contra][v] - man[side][v] for v in man[contra] if v in man[side]}
         findings.append(
             {
-                "finding": "without fibrosis the post-op tongue moves less far to the resected "
-                "(right) side than to the left",
-                "reproduced": lr["postop"] > 0,
-                "numbers": f"post-op left {man['left']['postop']:.2f} mm, right "
-                f"{man['right']['postop']:.2f} mm (pre-op left - right "
-                f"{lr.get('preop', 0):+.2f} mm)",
+                "finding": f"without fibrosis the post-op tongue moves less far to the resected "
+                f"({side}) side than to the {contra}",
+                "reproduced": cs["postop"] > 0,
+                "numbers": f"post-op {contra} {man[contra]['postop']:.2f} mm, {side} "
+                f"{man[side]['postop']:.2f} mm (pre-op {contra} - {side} "
+                f"{cs.get('preop', 0):+.2f} mm)",
             }
         )
-        reversed_ = [name[k] for k in fib if lr[name[k]] < 0]
+        reversed_ = [name[k] for k in fib if cs[name[k]] < 0]
         findings.append(
             {
-                "finding": "fibrosis reverses that asymmetry (left becomes the shorter side)",
+                "finding": f"fibrosis reverses that asymmetry ({contra} becomes the shorter side)",
                 "reproduced": bool(fib) and len(reversed_) == len(fib),
-                "numbers": f"left - right < 0 in {len(reversed_)} of {len(fib)} fibrosis variants: "
-                + ", ".join(f"{name[k]} {lr[name[k]]:+.2f} mm" for k in fib),
+                "numbers": f"{contra} - {side} < 0 in {len(reversed_)} of {len(fib)} fibrosis "
+                "variants: " + ", ".join(f"{name[k]} {cs[name[k]]:+.2f} mm" for k in fib),
             }
         )
-    if fib and "left" in loss and "down" in loss:
+    if fib and contra in loss and "down" in loss:
         closest = min(
             (name[k] for k in fib),
             key=lambda v: (
-                abs(loss["left"][v] - PATIENT_LOSS_PERCENT)
+                abs(loss[contra][v] - PATIENT_LOSS_PERCENT)
                 + abs(loss["down"][v] - PATIENT_LOSS_PERCENT)
             ),
         )
         spread = {
             m: (min(loss[m][name[k]] for k in fib), max(loss[m][name[k]] for k in fib))
-            for m in ("left", "down")
+            for m in (contra, "down")
         }
         findings.append(
             {
-                "finding": f"the patient lost about {PATIENT_LOSS_PERCENT:.0f}% of the left and "
-                "downward protrusion",
-                "reproduced": abs(loss["left"][closest] - PATIENT_LOSS_PERCENT) <= 10
+                "finding": f"the patient lost about {PATIENT_LOSS_PERCENT:.0f}% of the "
+                f"contralateral ({contra}) and downward protrusion",
+                "reproduced": abs(loss[contra][closest] - PATIENT_LOSS_PERCENT) <= 10
                 and abs(loss["down"][closest] - PATIENT_LOSS_PERCENT) <= 10,
-                "numbers": f"closest variant {closest}: left {loss['left'][closest]:.0f}%, down "
-                f"{loss['down'][closest]:.0f}%; over the variants: left "
-                f"{spread['left'][0]:.0f} to {spread['left'][1]:.0f}%, down "
+                "numbers": f"closest variant {closest}: {contra} {loss[contra][closest]:.0f}%, "
+                f"down {loss['down'][closest]:.0f}%; over the variants: {contra} "
+                f"{spread[contra][0]:.0f} to {spread[contra][1]:.0f}%, down "
                 f"{spread['down'][0]:.0f} to {spread['down'][1]:.0f}%",
             }
         )

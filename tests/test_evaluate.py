@@ -312,6 +312,7 @@ def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_where_fibrosis_helps(eval
 def test_evaluate_surgery_checks(evaluated):
     _, r = evaluated
     assert r["warnings"] == []  # the wound closes, no crossing, every target reached
+    assert r["resected_side"] == "right"
     for stage in ("preop", "resection", "suture", "postop", "maneuvers"):
         assert r["stages"][stage] > 0
     assert r["resection"]["surface_watertight"]
@@ -389,3 +390,20 @@ def test_paper_comparison_on_known_numbers():
     assert (
         patient["reproduced"] and "closest variant 7mm_x6: left 30%, down 30%" in patient["numbers"]
     )
+    # the same tongue mirrored, resected on the left: every verdict is the same
+    mirrored = {{"left": "right", "right": "left"}.get(m, m): row for m, row in d.items()}
+    m = paper_comparison(mirrored, side="left")
+    assert [f["reproduced"] for f in m["findings"]] == [f["reproduced"] for f in c["findings"]]
+    assert "resected (left) side than to the right" in m["findings"][3]["finding"]
+    assert "closest variant 7mm_x6: right 30%, down 30%" in m["findings"][5]["numbers"]
+    with pytest.raises(ValueError, match="side"):
+        paper_comparison(d, side="top")
+
+
+def test_the_resected_side_is_the_delineation_side():
+    from app.evaluate import resected_side
+
+    steps = {s["step"]: s.get("inputs", {}) for s in load_case(CASE_PATH)["steps"]}
+    points = np.asarray(steps["delineation"]["points_mm"])
+    assert resected_side(points) == "right"
+    assert resected_side(points * [1, -1, 1]) == "left"
