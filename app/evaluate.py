@@ -149,6 +149,8 @@ def evaluate_case(
             values[spec.name] = spec.compute(inputs, dict(values), part)
         except RuntimeError as exc:
             raise RuntimeError(f"step '{spec.name}': {exc}") from exc
+        except ValueError as exc:  # a plan the step refuses (e.g. a folding volume)
+            raise ValueError(f"step '{spec.name}': {exc}") from exc
         stages[spec.name] = time.perf_counter() - start
         done += w
     man = values["maneuvers"]

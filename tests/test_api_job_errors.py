@@ -46,7 +46,7 @@ def test_failed_jobs_carry_code_and_message_across_a_restart(tmp_path, monkeypat
         DegenerateChainError.code,
         None,
     )
-    assert bad["error"] == refused and "collinear" in bad["error"]
+    assert bad["error"] == refused and "on one line" in bad["error"]
     assert (broken["status"], broken["error_code"], broken["error_type"]) == (
         "failed",
         "internal_error",

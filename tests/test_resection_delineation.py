@@ -187,7 +187,7 @@ def test_each_invalid_chain_raises_its_error(box, box_index):
             np.array([[-0.01, 0, h], [0, 0, h], [0.01, 0, h]]),
             DegenerateChainError,
             "degenerate_chain",
-            "collinear",
+            "on one line",
         ),
     ]
     for points, error, code, words in cases:

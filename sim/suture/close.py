@@ -104,10 +104,14 @@ def close_wound(
     trimesh.repair.fix_winding(mesh)
     if mesh.volume < 0:
         mesh.invert()
+    hint = (
+        ": the wound could not be closed into one surface; make the resection volume smaller "
+        "(a shallower apex, or halfway vertices nearer the delineated area)"
+    )
     if not mesh.is_watertight:
-        raise CloseError("the closed surface is not watertight")
+        raise CloseError("the closed surface is not watertight" + hint)
     if not mesh.is_winding_consistent:
-        raise CloseError("the closed surface is not consistently oriented")
+        raise CloseError("the closed surface is not consistently oriented" + hint)
     seam = remap[np.unique(np.concatenate([edge_a, edge_b]))]
     v = np.array(mesh.vertices)
     f = np.asarray(mesh.faces)

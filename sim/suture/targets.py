@@ -119,5 +119,9 @@ def ring_targets(ring: np.ndarray, plane: SuturePlane) -> RingTargets:
         sign = 1 if np.mean(c[inner, 2]) > 0 else -1
         side[inner] = sign
     if side[chains[0][0][1:-1]][0] == side[chains[1][0][1:-1]][0]:
-        raise WoundError("both chains of the ring lie on the same side of the closure plane")
+        raise WoundError(
+            "the wound's two edges lie on the same side of the plane they are pulled to, so "
+            "they cannot be pulled together: move the halfway vertices back towards the "
+            "delineated area or reset them"
+        )
     return RingTargets(targets, side, frac)
