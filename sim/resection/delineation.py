@@ -179,8 +179,7 @@ def chain_normal(chain: np.ndarray, surface_normals: np.ndarray) -> np.ndarray:
     spread, axes = np.linalg.eigh(rel.T @ rel)
     if spread[1] <= MIN_FLATNESS**2 * spread[2]:
         raise DegenerateChainError(
-            "the delineation points coincide or lie (nearly) on one line: they enclose no "
-            "area"
+            "the delineation points coincide or lie (nearly) on one line: they enclose no area"
         )
     normal = axes[:, 0]
     facing = float((surface_normals @ normal).mean())
