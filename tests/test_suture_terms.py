@@ -214,6 +214,29 @@ def test_face_samples_cover_faces_at_spacing():
     assert d.max() < 1 * MM
 
 
+def test_a_large_wound_is_sampled_no_finer_than_the_cap_allows(monkeypatch):
+    import sim.suture.stream as stream
+
+    v = np.array([[0, 0, 0], [40, 0, 0], [0, 30, 0.0]]) * MM
+    f = np.array([[0, 1, 2]])
+    ids = np.array([0])
+    full = face_samples(v, f, ids, 1 * MM)
+    # under the cap: exactly the samples at the given spacing
+    spacing, face, bary = stream.contact_sampling(v, f, ids, 1 * MM)
+    assert spacing == 1 * MM
+    np.testing.assert_array_equal(face, full[0])
+    np.testing.assert_allclose(bary, full[1])
+    # over it: a wider spacing, no more samples than the cap, still covering the face
+    monkeypatch.setattr(stream, "MAX_CONTACT_SAMPLES", 60)
+    spacing, face, bary = stream.contact_sampling(v, f, ids, 1 * MM)
+    assert spacing > 1 * MM and len(face) <= 60 < len(full[0])
+    pts = bary @ v
+    r = np.random.default_rng(4).random((300, 2))
+    r = np.where(r.sum(1, keepdims=True) > 1, 1 - r, r)
+    probe = v[0] + r[:, :1] * (v[1] - v[0]) + r[:, 1:] * (v[2] - v[0])
+    assert np.linalg.norm(probe[:, None] - pts[None], axis=2).min(axis=1).max() < spacing
+
+
 def test_force_alone_equals_the_force_of_forces():
     """``force(x)``, which residual evaluations use, is the first item of ``forces(x)``."""
     from sim.fem.loads import ScaledForce, term_force

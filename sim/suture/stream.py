@@ -205,6 +205,28 @@ class SutureResult:
     stalls: tuple[str, ...] = ()
 
 
+MAX_CONTACT_SAMPLES = 4000
+"""The most wall samples of the contact: a wound larger than that at ``contact_spacing`` is
+sampled more coarsely (:func:`contact_sampling`). A 2 cm lateral-border wound has about 500;
+a 7 cm³ resection 40 mm deep had 35,832, and one pull step took 190 s of contact sums."""
+
+
+def contact_sampling(
+    vertices: np.ndarray, faces: np.ndarray, wound_ids: np.ndarray, spacing: float
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """(spacing m, sample faces, barycentric coordinates) of the wound's contact samples
+    (:func:`sim.suture.collision.face_samples`) at ``spacing``, or, where that gives more
+    than :data:`MAX_CONTACT_SAMPLES`, at a spacing widened until it gives no more (a
+    sample's contact stiffness then grows with its share of the wall's area)."""
+    sample_face, bary = face_samples(vertices, faces, wound_ids, spacing)
+    for _ in range(8):
+        if len(sample_face) <= MAX_CONTACT_SAMPLES:
+            break
+        spacing *= max(1.05, float(np.sqrt(len(sample_face) / MAX_CONTACT_SAMPLES)))
+        sample_face, bary = face_samples(vertices, faces, wound_ids, spacing)
+    return spacing, sample_face, bary
+
+
 def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> np.ndarray:
     """(K,) bool: samples farther than ``distance`` from every sample of the other wall at
     rest. Where the walls already meet (the bottom crease and the ends of the wound) they are
@@ -266,7 +288,9 @@ def suture(
     wound_ids = np.flatnonzero(wound.wound_faces)
     if len(wound_ids) == 0:
         raise WoundError("the resection has no wound faces to suture")
-    sample_face, bary = face_samples(rest_vertices, faces, wound_ids, params.contact_spacing)
+    spacing, sample_face, bary = contact_sampling(
+        rest_vertices, faces, wound_ids, params.contact_spacing
+    )
     centroids = rest_vertices[faces[wound_ids]].mean(axis=1)
     face_side = np.zeros(len(faces), dtype=np.int64)
     face_side[wound_ids] = np.where(plane.coordinates(centroids)[:, 2] >= 0, 1, -1)
@@ -282,10 +306,10 @@ def suture(
         sample_combinations(surface, faces, sample_face, bary),
         sample_face,
         sample_side,
-        params.contact_stiffness,
+        params.contact_stiffness * (spacing / params.contact_spacing) ** 2,  # per wall area
         params.contact_thickness,
         params.contact_softness,
-        2.5 * params.contact_spacing,
+        2.5 * spacing,
         node_count=n_nodes,
     )
     loops = rim_loops(faces, wound.wound_faces)
