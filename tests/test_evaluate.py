@@ -263,7 +263,7 @@ def evaluated(tmp_path_factory):
 
 
 #: maneuvers in which fibrosis lets the tip travel a little further (known disagreement below)
-FIBROSIS_HELPS = ("forward", "right", "retraction")
+FIBROSIS_HELPS = ("right",)
 
 
 def test_evaluate_travelled_distances(evaluated):
@@ -298,9 +298,9 @@ def test_evaluate_travelled_distances(evaluated):
 @pytest.mark.xfail(
     strict=True,
     reason="known disagreement: in our model fibrosis near the right lateral border lets the tip "
-    "travel a little further forward, to the right and back (at 141 mm^3: right 6.46 mm without "
-    "fibrosis, 6.51 mm at 14 mm x 24; forward 6 % and retraction 2 % further); the brief expects "
-    "no more than without fibrosis, and the paper saw no noticeable change forward",
+    "travel further to the right (at 141 mm^3: 7.7 mm without fibrosis, 8.0 mm at 14 mm x 24; "
+    "at 16 mm^3 7.88 and 8.60 mm): the right hyoglossus alone moves the tip further right "
+    "with fibrosis (README); the brief expects no more than without fibrosis",
 )
 @pytest.mark.parametrize("maneuver", FIBROSIS_HELPS)
 def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_where_fibrosis_helps(evaluated, maneuver):

@@ -59,3 +59,37 @@ def test_postop_model_and_fibrosis(case):
     assert len(m.tongue.fibres) > 0 and len(m.voxel.jaw_nodes) > 0
     assert np.all(m.scar_distance[m.fibrosis] <= 7 * MM)
     np.testing.assert_allclose(m.fibrosis_scale()[m.fibrosis], 6.0)
+
+
+def test_a_post_op_model_of_the_untouched_rest_shape_is_the_pre_op_model():
+    """The post-op path (re-voxelize a surface, carry the muscle field) applied to the pre-op
+    tongue's own rest shape, nothing removed, gives the pre-op model: same mesh, same
+    muscles, the same tip travel under one excitation (the null surgery of
+    benchmarks/null_surgery.py; its settled-shape variant is what counts gravity twice)."""
+    from types import SimpleNamespace
+
+    from sim.maneuvers import ActivationPattern, rest_tip, tip_travel
+    from sim.muscles.model import builtin_sigma_max, voxel_model_from
+    from sim.suture.embedded import embedded_points
+    from sim.tongue import preop_voxel_mesh
+
+    volume = 141e-9
+    vm = preop_voxel_mesh(volume)
+    preop = voxel_model_from(vm, builtin_field(), builtin_sigma_max())
+    shape = embedded_points(vm.surface_embedding, vm.mesh.hexes).values(vm.mesh.nodes)
+    plan = SimpleNamespace(
+        vertices=shape,
+        faces=np.asarray(preop_surface().faces),
+        field=builtin_field(),
+        scar_points=np.zeros((1, 3)),
+    )
+    again = build_postop(plan, volume, 0.0, 1.0).tongue
+    np.testing.assert_array_equal(again.mesh.hexes, preop.mesh.hexes)
+    np.testing.assert_allclose(again.mesh.nodes, preop.mesh.nodes, atol=1e-12)
+    np.testing.assert_array_equal(again.mesh.fixed, preop.mesh.fixed)
+    z = np.zeros(3)
+    pattern = ActivationPattern("up", {"GGA": 0.2, "TRANS": 0.2}, z, z, z, 0.0, "reached", 0, 0.0)
+    a, _ = tip_travel(preop, pattern, "preop", None, rest_tip(preop))
+    b, _ = tip_travel(again, pattern, "again", None, rest_tip(again))
+    assert a.distance > 1e-3
+    np.testing.assert_allclose(b.distance, a.distance, rtol=1e-9)

@@ -83,6 +83,35 @@ def test_field_moves_with_the_tissue(sutured):
     np.testing.assert_allclose(np.linalg.norm(result.field.directions, axis=1), 1.0)
 
 
+def test_a_tongue_relieved_of_gravity_returns_to_its_rest_shape():
+    """Hyperelastic, so reversible: a block standing on its base, settled under gravity and
+    then unloaded (no knots or other force), is back in its reference configuration."""
+    from sim.fem.box import box_mesh, nodes_on_plane
+    from sim.fem.model import FEModel
+    from sim.fem.static import solve_static
+    from sim.suture.stream import unloaded
+
+    mesh = box_mesh((3, 3, 3), (0.03, 0.03, 0.03))
+    mesh = mesh.with_fixed(nodes_on_plane(mesh, 2, 0.0))
+    model = FEModel.from_mesh(mesh)
+    sagged = solve_static(model).x
+    assert np.abs(sagged - mesh.nodes).max() > 0.1 * MM  # it did sag
+    back = unloaded(model, (), sagged)
+    np.testing.assert_allclose(back, mesh.nodes, atol=1e-4 * MM)
+
+
+def test_unloading_the_sutured_box_lifts_it_and_keeps_it_closed():
+    w, wound, _ = _box_case(141 * MM3)
+    settled = list(suture(wound, SutureParams(unload_gravity=False)))[-1]
+    lifted = list(suture(wound, SutureParams(unload_gravity=True)))[-1]
+    assert lifted.knot_count == settled.knot_count
+    # relieved of its weight the tissue stands higher, and the wound stays shut
+    rise = lifted.vertices[:, 2].mean() - settled.vertices[:, 2].mean()
+    assert rise > 0.05 * MM, rise
+    assert lifted.max_gap_m < 0.5 * MM and lifted.self_intersections == 0
+    np.testing.assert_allclose(lifted.volume, settled.volume, rtol=0.02)
+
+
 def test_cancel_ends_without_result():
     _, wound, _ = _box_case(141 * MM3)
     stop = threading.Event()

@@ -59,6 +59,13 @@ INPUT_SCHEMA = {
             "default": _DEFAULTS.settle_seconds,
             "description": "simulated seconds of stage 2 (knots tied, gravity alone)",
         },
+        "unload_gravity": {
+            "type": "boolean",
+            "default": _DEFAULTS.unload_gravity,
+            "description": "relieve the settled tongue of gravity before the post-op model "
+            "takes its shape as stress-free (false: the paper's method, which counts gravity "
+            "twice in the post-op model)",
+        },
     },
     "additionalProperties": False,
 }
@@ -78,6 +85,7 @@ def params_of(inputs: dict):
         pull_steps=int(inputs["pull_steps"]),
         target_tolerance=inputs["target_tolerance_mm"] * MM,
         settle_seconds=float(inputs["settle_seconds"]),
+        unload_gravity=bool(inputs.get("unload_gravity", _DEFAULTS.unload_gravity)),
     )
 
 

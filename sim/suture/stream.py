@@ -22,6 +22,17 @@ knots alone. The wall contact is not evaluated in this stage: the knots hold the
 together and the walls are removed when the hole is closed, and the contact term costs most
 of a step's time.
 
+Then (``params.unload_gravity``, on by default) the settled tissue is relieved of gravity: a
+static solve with the knots alone and no gravity, from the settled state, gives the shape
+that the post-op model takes as stress-free. The post-op model is built from the sutured
+shape as if it carried no load, and then sags under gravity again, so the settled shape
+itself (the paper's method, ``unload_gravity=False``) would count gravity twice. Measured by
+a null surgery (the pre-op tongue's own gravity-settled shape re-meshed as a post-op model,
+no tissue removed; ``benchmarks/null_surgery.py``): at 16 mm^3 that alone changed the travel
+of the six maneuvers by +5 % (forward) to -25 % (up). With the unloading, the ~2 cm patient
+case's post-op model without fibrosis moves within 6 % of the pre-op model in every maneuver
+(it lost 10-24 % before).
+
 Then the remaining hole is closed (:mod:`sim.suture.close`), the muscle field is carried along
 (:mod:`sim.suture.field`) and the FE mesh is discarded.
 
@@ -36,7 +47,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -68,6 +79,9 @@ class SutureParams:
     ``time_step`` s; ``pull_steps`` the most stage-1 steps; ``target_tolerance`` m;
     ``settle_seconds`` of stage 2 with ``settle_time_step`` s; ``gravity`` on or off;
     ``bulk_modulus`` Pa of the suture FE model (None: the solver's default);
+    ``unload_gravity``: after settling, relieve the tissue of gravity (module docstring)
+    before the surface is closed, so that the post-op model does not count gravity twice
+    (False: the paper's method).
     ``wound_element_scale``: stiffness multiplier of the elements that hold the wound walls.
     Those voxels are partly empty (their centroid is in tissue, the rest of the cell lies in
     the resected gap), so closing the gap compresses them; at full stiffness their
@@ -89,6 +103,7 @@ class SutureParams:
     gravity: bool = True
     bulk_modulus: float | None = None
     wound_element_scale: float = 0.05
+    unload_gravity: bool = True
 
     def __post_init__(self):
         positive = (
@@ -238,6 +253,21 @@ def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> 
             d, _ = cKDTree(points[other]).query(points[mine])
             keep[mine] = d > distance
     return keep
+
+
+def unloaded(model: FEModel, terms: tuple, x: np.ndarray, device=None) -> np.ndarray:
+    """The equilibrium (N, 3) m of ``model`` under the force ``terms`` alone (e.g. the knots),
+    without gravity, from the settled positions ``x``: the sutured tongue relieved of its
+    weight. Raises :class:`DynamicSolveError` when the static solve finds none."""
+    from sim.fem.static import StaticSolveError, solve_static
+
+    weightless = replace(model, gravity=(0.0, 0.0, 0.0))
+    try:
+        return solve_static(weightless, Loads(forces=tuple(terms)), x0=x, device=device).x
+    except StaticSolveError as exc:
+        raise DynamicSolveError(
+            f"the sutured tongue could not be relieved of gravity: {exc}"
+        ) from exc
 
 
 def _converged(states, stalls: list[str]):
@@ -419,6 +449,8 @@ def suture(
             states.close()
     if _stopped(stop_event):
         return
+    if params.unload_gravity and params.gravity:
+        x = unloaded(model, (knots,), x, device)
 
     deformed = surface.values(x)
     gap = max_gap(deformed, edge_a, edge_b)
