@@ -1,6 +1,7 @@
 """Plan step ``suture``: close the wound of the resection (:func:`sim.suture.stream.suture`):
 point forces pull the walls to the virtual plane, virtual knots tie the edges, the tissue
-settles under gravity and the remaining hole is closed. Runs as a job (heavy) and streams one
+settles under gravity, is relieved of it (``unload_gravity``: the post-op model sags again) and
+the remaining hole is closed. Runs as a job (heavy) and streams one
 frame per simulation step (:func:`frame_event`): the embedded surface's vertices, the point
 forces and their targets (paper Figure 6) and the knots, in mm and N, so a browser can watch."""
 
