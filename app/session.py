@@ -839,13 +839,15 @@ def _job_record_dict(rec: JobRecord) -> dict:
 
 
 def _summaries_agree(a: dict, b: dict, rtol: float = 1e-6) -> bool:
-    """Same keys and values, numbers equal to ``rtol`` (recomputed floats may differ in the
-    last bits across machines)."""
+    """Whether a recomputed summary ``a`` says what the saved one ``b`` said: every key of
+    ``b`` in ``a`` with the same value, numbers equal to ``rtol`` (recomputed floats may
+    differ in the last bits across machines). Keys that only ``a`` has (quantities a newer
+    version also reports) do not count."""
     fa, fb = dict(_flatten(a)), dict(_flatten(b))
-    if fa.keys() != fb.keys():
+    if not fb.keys() <= fa.keys():
         return False
-    for key, x in fa.items():
-        y = fb[key]
+    for key, y in fb.items():
+        x = fa[key]
         if isinstance(x, int | float) and isinstance(y, int | float):
             if not math.isclose(x, y, rel_tol=rtol, abs_tol=1e-12):
                 return False

@@ -235,6 +235,25 @@ def test_recomputed_value_that_disagrees_with_its_summary_is_reported(tmp_path, 
     store.close()
 
 
+def test_a_newer_summary_with_more_quantities_still_agrees_with_a_saved_one():
+    from app.session import _summaries_agree
+
+    saved = {"max_gap_mm": 0.128, "knots": [1, 2]}
+    assert _summaries_agree({**saved, "warnings": ["new"], "reach_mm": 3.0}, saved)
+    assert not _summaries_agree({"max_gap_mm": 0.128}, saved)  # a saved quantity is gone
+    assert not _summaries_agree({"max_gap_mm": 0.2, "knots": [1, 2]}, saved)
+    assert _summaries_agree({"max_gap_mm": 0.128 * (1 + 1e-9), "knots": [1, 2]}, saved)
+
+
+def test_a_suture_recorded_before_the_relief_of_gravity_replays_as_it_was_computed():
+    from app.steps import suture as suture_step
+
+    new = suture_step.STEP.normalize({})
+    assert new["unload_gravity"] is True and suture_step.params_of(new).unload_gravity
+    old = {k: v for k, v in new.items() if k != "unload_gravity"}  # as saved before
+    assert not suture_step.params_of(old).unload_gravity
+
+
 def test_waiting_inside_an_event_callback_is_refused_not_deadlocked(manager):
     s = new_session(manager)
     errors = []

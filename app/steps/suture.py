@@ -86,7 +86,8 @@ def params_of(inputs: dict):
         pull_steps=int(inputs["pull_steps"]),
         target_tolerance=inputs["target_tolerance_mm"] * MM,
         settle_seconds=float(inputs["settle_seconds"]),
-        unload_gravity=bool(inputs.get("unload_gravity", _DEFAULTS.unload_gravity)),
+        # a plan recorded before this input existed was sutured by the paper's method
+        unload_gravity=bool(inputs.get("unload_gravity", False)),
     )
 
 
