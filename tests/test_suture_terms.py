@@ -235,6 +235,15 @@ def test_a_large_wound_is_sampled_no_finer_than_the_cap_allows(monkeypatch):
     r = np.where(r.sum(1, keepdims=True) > 1, 1 - r, r)
     probe = v[0] + r[:, :1] * (v[1] - v[0]) + r[:, 1:] * (v[2] - v[0])
     assert np.linalg.norm(probe[:, None] - pts[None], axis=2).min(axis=1).max() < spacing
+    # a wound of many small faces: their vertices are samples at any spacing, so the spacing
+    # (and with it each sample's stiffness) is not widened in vain
+    g = np.stack(np.meshgrid(np.arange(9.0), np.arange(9.0), indexing="ij"), -1).reshape(-1, 2)
+    grid = np.column_stack([g, np.zeros(len(g))]) * MM
+    i = (np.arange(8)[:, None] * 9 + np.arange(8)[None, :]).ravel()
+    tris = np.concatenate([np.stack([i, i + 9, i + 1], 1), np.stack([i + 1, i + 9, i + 10], 1)])
+    monkeypatch.setattr(stream, "MAX_CONTACT_SAMPLES", 40)
+    spacing, face, _ = stream.contact_sampling(grid, tris, np.arange(len(tris)), 1.5 * MM)
+    assert len(face) == 81 and spacing == 1.5 * MM
 
 
 def test_force_alone_equals_the_force_of_forces():

@@ -84,6 +84,10 @@ def run(args) -> int:
             progress.finish()
         print(f"glossplan evaluate: the simulation failed: {exc}", file=sys.stderr)
         return 1
+    except ValueError:  # a plan a step refuses: the error goes below the progress line
+        if not args.quiet:
+            progress.finish()
+        raise
     if not args.quiet:
         progress.finish()
     paths = write_outputs(evaluation, args.out)

@@ -14,7 +14,7 @@ import numpy as np
 import trimesh
 
 from app.steps.spec import Artifact, StepSpec
-from sim.suture.stream import SutureParams
+from sim.suture.stream import UNLOAD_FAILED, SutureParams
 
 MM = 1e-3
 MM3 = 1e-9
@@ -158,6 +158,11 @@ def warnings_of(result) -> list[str]:
         out.append(
             f"the wound edges stay up to {gap:.1f} mm apart before the hole is closed: raise "
             "the pull force or make the resection volume smaller"
+        )
+    if any(stall.startswith(UNLOAD_FAILED) for stall in getattr(result, "stalls", ())):
+        out.append(
+            "the sutured tongue could not be relieved of gravity, so the post-op model counts "
+            "gravity twice (the README's honest comparison): its predicted motion is biased"
         )
     if result.self_intersections:
         out.append(

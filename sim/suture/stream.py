@@ -237,8 +237,11 @@ def contact_sampling(
     for _ in range(8):
         if len(sample_face) <= MAX_CONTACT_SAMPLES:
             break
-        spacing *= max(1.05, float(np.sqrt(len(sample_face) / MAX_CONTACT_SAMPLES)))
-        sample_face, bary = face_samples(vertices, faces, wound_ids, spacing)
+        wider = spacing * max(1.05, float(np.sqrt(len(sample_face) / MAX_CONTACT_SAMPLES)))
+        face, b = face_samples(vertices, faces, wound_ids, wider)
+        if len(face) > 0.95 * len(sample_face):
+            break  # the faces' own vertices dominate: a wider lattice removes no samples
+        spacing, sample_face, bary = wider, face, b
     return spacing, sample_face, bary
 
 
@@ -253,6 +256,11 @@ def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> 
             d, _ = cKDTree(points[other]).query(points[mine])
             keep[mine] = d > distance
     return keep
+
+
+UNLOAD_FAILED = "not relieved of gravity"
+"""How a stall of the relief of gravity begins (:attr:`SutureResult.stalls`): the sutured
+shape is then the settled one, and the post-op model counts gravity twice."""
 
 
 def unloaded(model: FEModel, terms: tuple, x: np.ndarray, device=None) -> np.ndarray:
@@ -318,6 +326,7 @@ def suture(
     wound_ids = np.flatnonzero(wound.wound_faces)
     if len(wound_ids) == 0:
         raise WoundError("the resection has no wound faces to suture")
+    fine_face, fine_bary = face_samples(rest_vertices, faces, wound_ids, params.contact_spacing)
     spacing, sample_face, bary = contact_sampling(
         rest_vertices, faces, wound_ids, params.contact_spacing
     )
@@ -326,8 +335,9 @@ def suture(
     face_side[wound_ids] = np.where(plane.coordinates(centroids)[:, 2] >= 0, 1, -1)
     sample_side = face_side[sample_face]
     sample_points = np.einsum("kj,kjd->kd", bary, rest_vertices[faces[sample_face]])
-    scale = np.ones(mesh.element_count)
-    scale[np.unique(voxel.embed(sample_points).element)] = params.wound_element_scale
+    scale = np.ones(mesh.element_count)  # the wound's elements, found at the fine spacing
+    fine_points = np.einsum("kj,kjd->kd", fine_bary, rest_vertices[faces[fine_face]])
+    scale[np.unique(voxel.embed(fine_points).element)] = params.wound_element_scale
     keep = _away_from_crease(sample_points, sample_side, 2.0 * params.contact_spacing)
     sample_face, bary, sample_side = sample_face[keep], bary[keep], sample_side[keep]
     contact = WallContact(
@@ -450,7 +460,12 @@ def suture(
     if _stopped(stop_event):
         return
     if params.unload_gravity and params.gravity:
-        x = unloaded(model, (knots,), x, device)
+        try:
+            x = unloaded(model, (knots,), x, device)
+        except DynamicSolveError as exc:  # keep the settled shape, and say so
+            stalls.append(f"{UNLOAD_FAILED}: {exc}")
+        if _stopped(stop_event):
+            return
 
     deformed = surface.values(x)
     gap = max_gap(deformed, edge_a, edge_b)
