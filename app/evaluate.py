@@ -384,7 +384,8 @@ def session_report(session) -> tuple[dict, str]:
 
 
 PATIENT_LOSS_PERCENT = 30.0
-"""The paper's patient lost about 30 % of the left and the downward protrusion."""
+"""The paper's patient lost about 30 % of the contralateral (left) and the downward
+protrusion."""
 
 
 def _variant_key(name: str) -> tuple[float, float] | None:
@@ -395,10 +396,18 @@ def _variant_key(name: str) -> tuple[float, float] | None:
     return float(extent), float(factor)
 
 
+MIDLINE_MM = 3.0
+"""A delineation whose mean y lies within this many mm of the midline has no resected side."""
+
+
 def resected_side(points_mm) -> str:
-    """``"right"`` or ``"left"``: the side of the delineation (its mean y; y > 0 is the
-    patient's right, the side of the ``_R`` muscles)."""
-    return "right" if float(np.mean(np.asarray(points_mm, dtype=float)[:, 1])) > 0 else "left"
+    """``"right"``, ``"left"`` or ``"midline"``: the side of the delineation (its mean y, mm;
+    y > 0 is the patient's right, the side of the ``_R`` muscles; within
+    :data:`MIDLINE_MM` of y = 0, neither)."""
+    y = float(np.mean(np.asarray(points_mm, dtype=float)[:, 1]))
+    if abs(y) <= MIDLINE_MM:
+        return "midline"
+    return "right" if y > 0 else "left"
 
 
 def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]], side: str = "right") -> dict:
@@ -406,10 +415,11 @@ def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]], side: str 
     distances (maneuver -> variant -> mm) reproduce, with the numbers: ``loss_percent``
     (maneuver -> variant -> % lost against the pre-op model) and ``findings`` (a list of
     ``{finding, reproduced, numbers}``). ``side``: the resected side (the paper's patient's
-    was the right); the findings about the contralateral side are mirrored for a left one."""
-    if side not in ("left", "right"):
-        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-    contra = "left" if side == "right" else "right"
+    was the right); the findings about the contralateral side are mirrored for a left one,
+    and left out for a ``"midline"`` resection (they have no side to compare)."""
+    if side not in ("left", "right", "midline"):
+        raise ValueError(f"side must be 'left', 'right' or 'midline', got {side!r}")
+    contra = {"right": "left", "left": "right"}.get(side, "")  # "" names no maneuver
     man = {m: dict(row) for m, row in distances_mm.items()}
     fib = sorted({k for row in man.values() for v in row if (k := _variant_key(v))})
     name = {k: f"{k[0]:g}mm_x{k[1]:g}" for k in fib}
@@ -445,7 +455,7 @@ def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]], side: str 
                 + (f"; exceptions: {'; '.join(broken)}" if broken else ""),
             }
         )
-    if fib and loss:
+    if fib and loss and contra:
         mean_loss = {m: float(np.mean([row[name[k]] for k in fib])) for m, row in loss.items()}
         ranked = sorted(mean_loss, key=mean_loss.get, reverse=True)
         findings.append(

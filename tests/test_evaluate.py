@@ -398,6 +398,9 @@ def test_paper_comparison_on_known_numbers():
     assert "closest variant 7mm_x6: right 30%, down 30%" in m["findings"][5]["numbers"]
     with pytest.raises(ValueError, match="side"):
         paper_comparison(d, side="top")
+    # a midline resection has no contralateral side: only the fibrosis findings remain
+    mid = paper_comparison(d, side="midline")
+    assert [f["finding"] for f in mid["findings"]] == [f["finding"] for f in c["findings"][:2]]
 
 
 def test_the_resected_side_is_the_delineation_side():
@@ -407,3 +410,4 @@ def test_the_resected_side_is_the_delineation_side():
     points = np.asarray(steps["delineation"]["points_mm"])
     assert resected_side(points) == "right"
     assert resected_side(points * [1, -1, 1]) == "left"
+    assert resected_side(points * [1, 0.1, 1]) == "midline"  # mean y within 3 mm
