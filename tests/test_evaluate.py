@@ -126,12 +126,16 @@ def test_warnings_name_an_open_wound_a_self_intersecting_suture_and_a_missed_tar
     from app.steps import maneuvers as maneuvers_step
     from app.steps import suture as suture_step
     from sim.maneuvers import ActivationPattern
+    from sim.suture.stream import UNLOAD_FAILED
 
-    good = SimpleNamespace(max_gap_m=0.3e-3, self_intersections=0)
+    good = SimpleNamespace(max_gap_m=0.3e-3, self_intersections=0, stalls=("pull step 2",))
     assert suture_step.warnings_of(good) == []
-    bad = SimpleNamespace(max_gap_m=2.5e-3, self_intersections=7)
-    gap, crossing = suture_step.warnings_of(bad)
+    bad = SimpleNamespace(
+        max_gap_m=2.5e-3, self_intersections=7, stalls=(f"{UNLOAD_FAILED}: no equilibrium",)
+    )
+    gap, unloaded, crossing = suture_step.warnings_of(bad)
     assert "2.5 mm apart" in gap and "7 triangle pairs" in crossing
+    assert "counts gravity twice" in unloaded
 
     def pattern(name, status, residual):
         z = np.zeros(3)

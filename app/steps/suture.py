@@ -159,7 +159,7 @@ def warnings_of(result) -> list[str]:
             f"the wound edges stay up to {gap:.1f} mm apart before the hole is closed: raise "
             "the pull force or make the resection volume smaller"
         )
-    if any(stall.startswith(UNLOAD_FAILED) for stall in getattr(result, "stalls", ())):
+    if any(stall.startswith(UNLOAD_FAILED) for stall in result.stalls):
         out.append(
             "the sutured tongue could not be relieved of gravity, so the post-op model counts "
             "gravity twice (the README's honest comparison): its predicted motion is biased"

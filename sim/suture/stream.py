@@ -227,13 +227,18 @@ a 7 cm³ resection 40 mm deep had 35,832, and one pull step took 190 s of contac
 
 
 def contact_sampling(
-    vertices: np.ndarray, faces: np.ndarray, wound_ids: np.ndarray, spacing: float
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    wound_ids: np.ndarray,
+    spacing: float,
+    samples: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """(spacing m, sample faces, barycentric coordinates) of the wound's contact samples
     (:func:`sim.suture.collision.face_samples`) at ``spacing``, or, where that gives more
     than :data:`MAX_CONTACT_SAMPLES`, at a spacing widened until it gives no more (a
-    sample's contact stiffness then grows with its share of the wall's area)."""
-    sample_face, bary = face_samples(vertices, faces, wound_ids, spacing)
+    sample's contact stiffness then grows with its share of the wall's area). ``samples``:
+    the samples at ``spacing``, if the caller has them already."""
+    sample_face, bary = samples or face_samples(vertices, faces, wound_ids, spacing)
     for _ in range(8):
         if len(sample_face) <= MAX_CONTACT_SAMPLES:
             break
@@ -328,7 +333,7 @@ def suture(
         raise WoundError("the resection has no wound faces to suture")
     fine_face, fine_bary = face_samples(rest_vertices, faces, wound_ids, params.contact_spacing)
     spacing, sample_face, bary = contact_sampling(
-        rest_vertices, faces, wound_ids, params.contact_spacing
+        rest_vertices, faces, wound_ids, params.contact_spacing, (fine_face, fine_bary)
     )
     centroids = rest_vertices[faces[wound_ids]].mean(axis=1)
     face_side = np.zeros(len(faces), dtype=np.int64)
