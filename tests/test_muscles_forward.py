@@ -201,3 +201,18 @@ def test_indefinite_tangent_far_from_equilibrium_still_converges_to_the_same_sta
     passive = simulate_static(model, {})
     other = simulate_static(model, {"HG": 0.5}, start=passive.x)
     np.testing.assert_allclose(other.x, res.x, atol=1e-3 * MM)  # Newton tolerance: ~0.4 um
+
+
+@pytest.mark.parametrize("group", ["GGP", "STY"])
+def test_shifting_the_first_tangent_skips_only_the_failed_cholesky_test(model, group):
+    """With a muscle active the tangent at rest is indefinite, so a solve that tests the
+    plain tangent first fails one Cholesky factorisation and then shifts by the smallest
+    shift (NewtonShift.start). Starting there (simulate_static's default with muscles) follows
+    the same iterates: the same equilibrium, iterations and residuals, one factorisation
+    fewer."""
+    plain = simulate_static(model, {group: 0.5}, options=NewtonOptions(shift_first=False))
+    first = simulate_static(model, {group: 0.5})
+    assert first.static.factorizations == plain.static.factorizations - 1
+    assert first.iterations == plain.iterations
+    np.testing.assert_allclose(first.static.residual_norms, plain.static.residual_norms, rtol=1e-6)
+    np.testing.assert_allclose(first.x, plain.x, rtol=0, atol=1e-9)

@@ -162,7 +162,10 @@ class NewtonOptions:
     ``mixed``: iterate the element pressures alongside the positions (see :func:`newton`;
     False: the tangent's pressure is sκ(θ-1) at each iterate); ``local_shift``: shift an
     indefinite Newton matrix where the element stresses are (:class:`NewtonShift`; mixed
-    Newton only), not along the whole diagonal.
+    Newton only), not along the whole diagonal; ``shift_first``: shift the first Newton
+    matrix of each load step by the smallest shift instead of testing the plain tangent
+    first (:meth:`NewtonShift.start`; for solves with muscles active that start far from
+    their equilibrium).
     """
 
     rtol: float = 1e-6
@@ -174,6 +177,7 @@ class NewtonOptions:
     secant_pairs: int = 8
     mixed: bool = True
     local_shift: bool = True
+    shift_first: bool = False
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -376,6 +380,22 @@ class NewtonShift:
         factor.factorize(K, symmetric=True, definite=False)
         return factor.solve(rhs, rtol=rtol)
 
+    def start(self) -> None:
+        """Begin at the smallest shift instead of the plain tangent. With muscles active, the
+        first tangent of a solve is indefinite: at 16 mm^3 with one group at 50 %, from rest
+        and from the passive equilibrium, for all eleven groups (the stretched active fibres
+        on the descending limb). Its failed Cholesky test costs a whole factorisation there
+        (0.21 s of GGP's 2.5 s: the negative pivot comes late), while the smallest shift
+        costs nothing where the tangent is definite: the passive solve from rest keeps its 7
+        iterations and 3 factorisations. Factorisations over the ten element-muscle groups
+        124 → 114 from rest and 129 → 119 from the passive equilibrium; STY 92 → 81 and
+        88 → 74; the same iterations and equilibria. Solves that start near their
+        equilibrium (an inverse simulation's trials, maneuvers warm-started from a similar
+        variant) gain nothing: the patient case's evaluation took 277 factorisations with it
+        and 272 without, so it is an option (``NewtonOptions.shift_first``) that
+        :func:`sim.muscles.model.simulate_static` turns on."""
+        self.tau = self.floor
+
     def stiffen(self) -> None:
         """After a shifted direction whose line search kept less than a tenth of it: the
         matrix was definite but the step went far along a soft mode, so shift ten times
@@ -463,6 +483,8 @@ def newton(system, x, lam, tol, factor, opts, norms):
     shift = NewtonShift.for_mesh(
         system.model.mesh, local=(lambda: system.stress_shift(pressure, lam)) if local else None
     )
+    if opts.shift_first:
+        shift.start()
     memory = SecantMemory(opts.secant_pairs)
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:

@@ -397,16 +397,18 @@ def simulate_static(
 ) -> MuscleResult:
     """Static equilibrium of ``model`` under the named excitations (module docstring), with
     gravity unless ``gravity=False``. ``start`` (N, 3): initial positions (e.g. the passive
-    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions`.
-    ``keep_factor``: see :func:`sim.fem.static.solve_static` (for sensitivities). Raises
+    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions` (default:
+    the defaults, with ``shift_first`` when a bundle is excited). ``keep_factor``: see :func:`sim.fem.static.solve_static` (for sensitivities). Raises
     :class:`ExcitationError` for bad excitations and :class:`MuscleSolveError` when no
     equilibrium is found."""
     from sim.fem.loads import Loads
-    from sim.fem.static import StaticSolveError, solve_static
+    from sim.fem.static import NewtonOptions, StaticSolveError, solve_static
 
     u = model.excitation_vector(excitations)
     fe = fe_model(model, u, gravity)
     terms = string_terms(model, u)
+    if options is None and u.any():  # the first tangent is indefinite (NewtonShift.start)
+        options = NewtonOptions(shift_first=True)
     try:
         res = solve_static(
             fe,
