@@ -184,6 +184,10 @@ class _SubProgress:
     def check(self) -> None:
         self._p.check()
 
+    @property
+    def stop_event(self):
+        return self._p.stop_event
+
     def __call__(self, fraction: float, message: str = "", frame: dict | None = None) -> None:
         text = f"{self._prefix}: {message}" if message else self._prefix
         self._p(self._lo + (self._hi - self._lo) * float(fraction), text, frame)

@@ -7,7 +7,8 @@ caller's thread, with progress, cooperative cancellation and events.
 - :class:`Progress`: handed to the task; ``progress(fraction, message, frame=None)`` reports
   progress (and optionally a frame: a small JSON-able dict, e.g. deformed vertices during
   suturing) and raises :class:`Cancelled` once a cancel was requested, so a task stops at its
-  next report. ``progress.check()`` only checks.
+  next report. ``progress.check()`` only checks; ``progress.stop_event`` is set by a cancel,
+  for computations that can stop between their own reports (the suture's time steps).
 - :class:`SessionWorker`: a FIFO of jobs served by one thread, started on demand and ended
   after ``idle_timeout`` seconds without work (so idle sessions hold no thread). A shared
   semaphore bounds how many sessions compute at once.
@@ -64,6 +65,7 @@ class Job:
     created: float = field(default_factory=time.time)
     updated: float = field(default_factory=time.time)
     cancel_requested: bool = False
+    cancel_event: threading.Event = field(default_factory=threading.Event, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _finished: threading.Event = field(default_factory=threading.Event, repr=False)
 
@@ -98,6 +100,7 @@ class Job:
             if self.finished:
                 return False
             self.cancel_requested = True
+            self.cancel_event.set()
             return True
 
     def finish_done(self, commit: Callable[[], None]) -> None:
@@ -123,6 +126,11 @@ class Progress:
     def check(self) -> None:
         if self._job.cancel_requested:
             raise Cancelled
+
+    @property
+    def stop_event(self) -> threading.Event:
+        """Set once a cancel was requested (for a computation's own stop checks)."""
+        return self._job.cancel_event
 
     def __call__(self, fraction: float, message: str = "", frame: dict | None = None) -> None:
         self.check()

@@ -154,3 +154,44 @@ def test_an_indefinite_newton_matrix_is_shifted_and_the_motion_is_the_same(monke
     assert travel > 0.03  # it buckled: the tip moved by centimetres
     for a, b in zip(runs[True], runs[False], strict=True):
         np.testing.assert_allclose(a.x, b.x, atol=1e-2 * travel)
+
+
+def test_stop_ends_the_stream_within_a_step():
+    """A stop set while a step iterates ends the stream at its next Newton iteration,
+    without yielding the unfinished step (a hard suture step can take tens of seconds)."""
+    from sim.fem.dynamics import simulate_adaptive
+
+    model = _cantilever()
+    tip = nodes_on_plane(model.mesh, 0, 0.04)
+    stop = threading.Event()
+    step_time, stopped_in = [], []
+
+    class TipLoad:
+        """A downward tip force that sets ``stop`` at its third evaluation in the third step."""
+
+        def __init__(self):
+            self.calls = 0
+
+        def forces(self, x):
+            if abs(step_time[-1] - 0.03) < 1e-9:
+                self.calls += 1
+                if self.calls == 3:
+                    stop.set()
+                    stopped_in.append(step_time[-1])
+            f = np.zeros_like(x)
+            f[tip, 2] = -0.05
+            return f, None
+
+    for run in (simulate, simulate_adaptive):
+        stop.clear()
+        step_time.clear()
+        stopped_in.clear()
+        term = TipLoad()
+
+        def loads(t, term=term):
+            step_time.append(t)
+            return Loads(forces=(term,))
+
+        states = list(run(model, loads, duration=0.1, stop=stop, options=DynamicsOptions(dt=0.01)))
+        assert stopped_in == [0.03]
+        np.testing.assert_allclose([s.t for s in states], [0.01, 0.02])  # not the third

@@ -172,3 +172,32 @@ def test_bad_inputs_name_the_field():
         "retraction",
     ]
     assert len(defaults["fibrosis_variants"]) == 6
+
+
+def test_a_cancel_stops_the_suture_stream_itself(planned):
+    """The suture step hands the session's cancel to the stream (``progress.stop_event``), so
+    it stops inside its time steps rather than at its next frame; the step then raises the
+    session's Cancelled. A progress that never raises shows the stream itself stopped."""
+    from app.worker import Cancelled
+
+    s = planned[0]
+
+    class Reporter:
+        def __init__(self):
+            self.stop_event = threading.Event()
+            self.frames = 0
+
+        def check(self):
+            if self.stop_event.is_set():
+                raise Cancelled
+
+        def __call__(self, fraction, message="", frame=None):
+            if frame is not None:
+                self.frames += 1
+                self.stop_event.set()  # as a cancel during the first frame would
+
+    reporter = Reporter()
+    inputs = suture_step.STEP.normalize(STEPS["suture"])
+    with pytest.raises(Cancelled):
+        suture_step.compute(inputs, {"resection": s.value("resection")}, reporter)
+    assert reporter.frames == 1

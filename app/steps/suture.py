@@ -125,7 +125,9 @@ def compute(inputs: dict, previous: dict, progress):
     progress(0.0, "building the suture model")
     result = None
     first = True
-    with contextlib.closing(suture(resection, params_of(inputs))) as frames:
+    # a session's cancel also stops the stream inside a time step, not only at a frame
+    stop = getattr(progress, "stop_event", None)
+    with contextlib.closing(suture(resection, params_of(inputs), stop_event=stop)) as frames:
         for item in frames:
             if isinstance(item, SutureResult):
                 result = item
@@ -134,6 +136,8 @@ def compute(inputs: dict, previous: dict, progress):
             progress(0.95 * item.progress, message, frame_event(item, faces if first else None))
             first = False
     if result is None:
+        if stop is not None and stop.is_set():
+            progress.check()  # raises the session's Cancelled
         raise RuntimeError("the suture stopped without a result")
     progress(1.0, "wound closed")
     return result

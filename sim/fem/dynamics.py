@@ -153,7 +153,9 @@ def simulate(
     the end of each step. ``duration`` s: stop after this much simulated time (None: run
     until ``stop`` is set or the consumer stops iterating). Yields one
     :class:`DynamicState` per step (not the initial state). Raises
-    :class:`DynamicSolveError` when a step does not converge.
+    :class:`DynamicSolveError` when a step does not converge. ``stop`` is checked before each
+    step and each of its Newton iterations: once set, the stream ends without the
+    unfinished step.
     """
     opts = options or DynamicsOptions()
     if callable(loads):
@@ -259,6 +261,8 @@ def simulate(
                     y, r, rn = y_p, r_p, rn_p
             fresh, its, blocked = False, 0, 0
             while rn > tol:
+                if stop is not None and stop.is_set():
+                    return  # mid-step: a hard step (a suture's contact) takes tens of seconds
                 if its >= opts.max_iterations:
                     raise DynamicSolveError(
                         f"time step to t={t1:.4g} s did not converge in {its} Newton "
