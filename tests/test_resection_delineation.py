@@ -146,6 +146,10 @@ def test_lateral_border_selection_is_a_disc_bounded_by_the_chain():
     assert d.max() < surface.edges_unique_length.max()
     left = lateral_border_chain(surface, side="left", length=0.02)
     assert np.all(left[:, 1] < 0)
+    # an area reaching past the tip or the back is refused with the admissible range
+    for distance in (0.0, 0.004, 0.07):
+        with pytest.raises(ValueError, match="distance_from_tip must lie between 5 and"):
+            lateral_border_chain(surface, length=0.02, distance_from_tip=distance)
 
 
 def _distance_to_segments(points, a, b):
