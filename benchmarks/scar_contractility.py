@@ -65,7 +65,10 @@ def main() -> None:
     models = {
         "postop": (postop.tongue, None),
         f"{variant.name}": (scarred.tongue, scale),
-        f"{variant.name}_non_contractile": (non_contractile(scarred.tongue, scarred.fibrosis), scale),
+        f"{variant.name}_non_contractile": (
+            non_contractile(scarred.tongue, scarred.fibrosis),
+            scale,
+        ),
     }
     travel: dict[str, dict[str, float]] = {p.maneuver: {} for p in patterns}
     for name, (tongue, s) in models.items():

@@ -147,8 +147,8 @@ def test_lateral_border_selection_is_a_disc_bounded_by_the_chain():
     left = lateral_border_chain(surface, side="left", length=0.02)
     assert np.all(left[:, 1] < 0)
     # an area reaching past the tip or the back is refused with the admissible range
-    for distance in (0.0, 0.004, 0.07):
-        with pytest.raises(ValueError, match="distance_from_tip must lie between 5 and"):
+    for distance in (0.0, 0.009, 0.07):
+        with pytest.raises(ValueError, match="distance_from_tip must lie between 10 and"):
             lateral_border_chain(surface, length=0.02, distance_from_tip=distance)
 
 

@@ -88,6 +88,37 @@ def test_cancel_running_and_queued_jobs():
     w.close(5)
 
 
+def test_a_cancel_sets_the_stop_event_that_tasks_and_their_parts_see():
+    """``progress.stop_event`` (and a session step part's) is the job's cancel event: a task
+    that runs a long computation without reports (the suture's time steps) hands it on, and
+    a cancel sets it; the task's next check then raises Cancelled."""
+    from app.session import _SubProgress
+    from app.worker import Cancelled
+
+    rec = Recorder()
+    w = worker(rec)
+    seen = []
+
+    def long_computation(progress):
+        part = _SubProgress(progress, 0.0, 1.0, "suture")
+        stop = part.stop_event
+        seen.append(stop.is_set())
+        j.request_cancel()
+        assert stop.wait(5)  # a computation's own loop sees the cancel without reporting
+        seen.append(stop.is_set())
+        try:
+            part.check()
+        except Cancelled:
+            seen.append("cancelled")
+            raise
+
+    j = job("s")
+    w.submit(j, long_computation)
+    assert j.wait(10) and j.status == "cancelled"
+    assert seen == [False, True, "cancelled"]
+    w.close(5)
+
+
 def test_failures_are_reported_and_the_worker_goes_on():
     rec = Recorder()
     w = worker(rec)

@@ -175,9 +175,10 @@ def test_bad_inputs_name_the_field():
 
 
 def test_a_cancel_stops_the_suture_stream_itself(planned):
-    """The suture step hands the session's cancel to the stream (``progress.stop_event``), so
-    it stops inside its time steps rather than at its next frame; the step then raises the
-    session's Cancelled. A progress that never raises shows the stream itself stopped."""
+    """The suture step hands the session's cancel to the stream (``progress.stop_event``),
+    which stops before its next time step or Newton iteration (tests/test_fem_dynamics.py)
+    rather than at its next frame; the step then raises the session's Cancelled. A progress
+    that never raises shows that the stream itself stopped."""
     from app.worker import Cancelled
 
     s = planned[0]

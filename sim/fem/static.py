@@ -163,9 +163,9 @@ class NewtonOptions:
     False: the tangent's pressure is sκ(θ-1) at each iterate); ``local_shift``: shift an
     indefinite Newton matrix where the element stresses are (:class:`NewtonShift`; mixed
     Newton only), not along the whole diagonal; ``shift_first``: shift the first Newton
-    matrix of each load step by the smallest shift instead of testing the plain tangent
-    first (:meth:`NewtonShift.start`; for solves with muscles active that start far from
-    their equilibrium).
+    matrix of each load step by the smallest local shift instead of testing the plain
+    tangent first (:meth:`NewtonShift.start`; for solves with muscles active that start far
+    from their equilibrium).
     """
 
     rtol: float = 1e-6
@@ -393,8 +393,11 @@ class NewtonShift:
         equilibrium (an inverse simulation's trials, maneuvers warm-started from a similar
         variant) gain nothing: the patient case's evaluation took 277 factorisations with it
         and 272 without, so it is an option (``NewtonOptions.shift_first``) that
-        :func:`sim.muscles.model.simulate_static` turns on."""
-        self.tau = self.floor
+        :func:`sim.muscles.model.simulate_static` turns on. Only the local shift starts
+        shifted: with the diagonal one, a failed Cholesky test is followed by the plain
+        LDLᵀ step, which this would skip."""
+        if self.local is not None:
+            self.tau = self.floor
 
     def stiffen(self) -> None:
         """After a shifted direction whose line search kept less than a tenth of it: the

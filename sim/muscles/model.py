@@ -397,8 +397,9 @@ def simulate_static(
 ) -> MuscleResult:
     """Static equilibrium of ``model`` under the named excitations (module docstring), with
     gravity unless ``gravity=False``. ``start`` (N, 3): initial positions (e.g. the passive
-    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions` (default:
-    the defaults, with ``shift_first`` when a bundle is excited). ``keep_factor``: see :func:`sim.fem.static.solve_static` (for sensitivities). Raises
+    solution; default: rest). ``options``: :class:`sim.fem.static.NewtonOptions`
+    (default: the defaults, with ``shift_first`` when a bundle is excited).
+    ``keep_factor``: see :func:`sim.fem.static.solve_static` (for sensitivities). Raises
     :class:`ExcitationError` for bad excitations and :class:`MuscleSolveError` when no
     equilibrium is found."""
     from sim.fem.loads import Loads

@@ -48,14 +48,16 @@ def lateral_border_chain(
     v = np.asarray(surface.vertices, dtype=float)
     x_tip = float(v[:, 0].min())
     x_c = x_tip + distance_from_tip
-    reach = (x_c - 0.25 * length - x_tip, x_c + 0.25 * length - x_tip)  # sampled x range
     depth = float(v[:, 0].max()) - x_tip
-    if not (reach[0] >= 0.0 and reach[1] <= depth):
+    if not (0.5 * length <= distance_from_tip <= depth - 0.5 * length):
         raise ValueError(
-            f"a {length * 1e3:.3g} mm long area {distance_from_tip * 1e3:.3g} mm behind the tip "
-            f"spans {reach[0] * 1e3:.3g} to {reach[1] * 1e3:.3g} mm behind it, but the tongue "
-            f"runs from 0 to {depth * 1e3:.3g} mm: distance_from_tip must lie between "
-            f"{0.25 * length * 1e3:.3g} and {(depth - 0.25 * length) * 1e3:.3g} mm"
+            f"a {length * 1e3:.3g} mm long area centred {distance_from_tip * 1e3:.3g} mm behind "
+            f"the tip would reach past the tip or the back of a tongue "
+            f"{depth * 1e3:.3g} mm long: distance_from_tip must lie between "
+            f"{0.5 * length * 1e3:.3g} and {(depth - 0.5 * length) * 1e3:.3g} mm"
+            if depth >= length
+            else f"the tongue is only {depth * 1e3:.3g} mm long: no room for a "
+            f"{length * 1e3:.3g} mm long area"
         )
     band = max(0.0015, 0.1 * length)
     centre = _lateral_most(v, s, x_c, band)

@@ -99,7 +99,7 @@ def element_size_study(
     from sim.fem.static import NewtonOptions
     from sim.muscles.model import MuscleSolveError, simulate_static, voxel_model
 
-    options = NewtonOptions(min_load_step=1.0 / 32.0)
+    options = NewtonOptions(min_load_step=1.0 / 32.0, shift_first=True)  # muscles on
 
     models = {ev: voxel_model(ev * MM3) for ev in element_volumes_mm3}
     rest, passive = {}, {}
