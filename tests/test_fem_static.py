@@ -270,3 +270,30 @@ def test_shifted_newton_matrix_equals_the_sparse_sum_on_any_pattern():
     )  # |diag| = 0: no shift, and the missing diagonal is no error
     shift.tau = 0.0
     assert shift.matrix(K) is K
+
+
+def test_gain_ratio_is_exact_on_a_quadratic_energy_and_drives_the_shift():
+    """Along a line the energy of a quadratic model is E(α) = s0 α + c α²/2, its slope
+    s(α) = s0 + c α, so the trapezoid rule is exact: ρ = E(α) / (s0 (α - α²/2)), and ρ = 1
+    exactly when the curvature is the shifted model's own (c = -s0). The shift then follows
+    Nielsen's rule: a third at ρ >= 1, unchanged at 1/2, 1.512 times at 0.1, and 0 once
+    below a tenth of the local floor."""
+    from sim.fem.static import NewtonShift, gain_ratio
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        s0, c, alpha = -rng.uniform(0.1, 10), rng.uniform(-5, 20), rng.uniform(0.05, 1.9)
+        energy = s0 * alpha + 0.5 * c * alpha**2
+        np.testing.assert_allclose(
+            gain_ratio(alpha, s0, s0 + c * alpha), energy / (s0 * (alpha - 0.5 * alpha**2))
+        )
+        np.testing.assert_allclose(gain_ratio(alpha, s0, s0 - s0 * alpha), 1.0)
+    assert gain_ratio(2.0, -1.0, 0.5) == float("inf")
+    shift = NewtonShift(max_step=1.0, local=lambda: None)
+    for gain, factor in ((1.0, 1 / 3), (5.0, 1 / 3), (0.5, 1.0), (0.1, 1.512)):
+        shift.tau = 3.0
+        shift.relax(gain)
+        np.testing.assert_allclose(shift.tau, 3.0 * factor)
+    shift.tau = 0.08  # a third of it is below a tenth of the floor (0.03)
+    shift.relax(1.0)
+    assert shift.tau == 0.0

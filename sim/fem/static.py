@@ -261,10 +261,10 @@ class NewtonShift:
     first and kept if no node moves further than ``max_step``. With the local shift that
     costs a factorisation and mostly gives steps the line search cuts to a few per cent: the
     first trial solve of the inverse bench's retraction, right and down maneuvers took 21,
-    12 and 9 factorisations with it, 6, 6 and 8 without.) τ shrinks tenfold after each
-    full step (back to the last definite shift if that was too far) and is dropped below
-    its smallest value: near equilibrium (a stable minimum, so K is positive definite) the
-    iterations are plain Newton again and converge quadratically.
+    12 and 9 factorisations with it, 6, 6 and 8 without.) After each full step τ follows
+    the gain ratio of the step, the Levenberg-Marquardt rule (:meth:`relax`), and it is
+    dropped below its smallest value: near equilibrium (a stable minimum, so K is positive
+    definite) the iterations are plain Newton again and converge quadratically.
 
     D is, first, the local stress shift ``local()`` when one is given
     (:meth:`sim.fem.equilibrium.EquilibriumSystem.stress_shift`: each element's Laplacian
@@ -273,10 +273,9 @@ class NewtonShift:
     of their negative curvature, so τ ~ 1 suffices and the rest of the tongue keeps its
     true stiffness. If τ D_local cannot make the matrix definite by ``TAU_LOCAL_MAX``
     (negative stiffness where no element stress is, e.g. under concentrated point forces),
-    the shift falls back to D = |diag K| from ``TAU_MIN`` for the rest of the solve. Two
-    rules keep the shift from costing a failed factorisation every iteration: a relaxation
-    stays above twice the last failed τ (a fading memory, :meth:`relax`), and a definite
-    matrix whose step the line search cut below a tenth is shifted more (:meth:`stiffen`).
+    the shift falls back to D = |diag K| from ``TAU_MIN`` for the rest of the solve. A
+    definite matrix whose step the line search cut below a tenth is shifted more
+    (:meth:`stiffen`).
 
     Measured at 16 mm^3 from rest with one group at 50 % (factorisations attempted, diagonal
     shift → local shift; same equilibria to 1 µm): GGP 20 → 11, GGA 19 → 16, GGM 18 → 12,
@@ -295,7 +294,6 @@ class NewtonShift:
         self.local = local  # callable -> the local shift matrix (CSR), or None
         self.tau = 0.0
         self.good: float | None = None  # the last τ whose matrix was positive definite
-        self.bad: float | None = None  # the largest τ that failed lately (fading)
         self._diagonal = None  # (a pattern, its diagonal's positions) for the diagonal shift
 
     @classmethod
@@ -366,7 +364,6 @@ class NewtonShift:
                 self.good = self.tau
                 return factor.solve(rhs, rtol=rtol)
             except NotPositiveDefiniteError:
-                self.bad = max(self.bad or 0.0, self.tau)
                 if self.tau >= self.ceiling:
                     if self.local is None:
                         break
@@ -412,20 +409,37 @@ class NewtonShift:
     def _use_diagonal(self) -> None:
         """Shift along |diag K| from ``TAU_MIN`` for the rest of the solve."""
         self.local = None
-        self.tau, self.good, self.bad = self.TAU_MIN, None, None
+        self.tau, self.good = self.TAU_MIN, None
 
-    def relax(self) -> None:
-        """After a full step: τ/10, but not within twice a τ that failed lately (the memory
-        halves with each relaxation), so a shift that keeps failing one decade lower is
-        probed closer instead of costing a failed factorisation every iteration."""
-        new = 0.1 * self.tau
-        if self.bad is not None:
-            new = max(new, 2.0 * self.bad)
-            self.bad *= 0.5
-        if new >= self.tau:
-            return
+    def relax(self, gain: float) -> None:
+        """After a full step whose gain ratio was ``gain`` (:func:`gain_ratio`): τ times
+        max(1/3, 1 - (2ρ - 1)³), Nielsen's Levenberg-Marquardt rule: a third where the
+        shifted model was right or too cautious (ρ >= 1), unchanged at ρ = 1/2, up to 1.5
+        times where the step overshot the energy's minimum along it; dropped to 0 below a
+        tenth of the local shift's floor (the floor itself for the diagonal shift).
+
+        It replaced a tenfold relaxation held above twice the last τ that failed (a fading
+        memory against repeated failed factorisations). Over the 60 solves of
+        ``benchmarks/newton_survey.py`` at 16 mm^3 (ten groups at 0.4, 0.5 and 0.6, from
+        rest and from the passive equilibrium): 725 → 598 factorisations (373 → 306 from
+        rest, 352 → 292 from the passive state; ``benchmarks/results/newton_survey_*``),
+        756 → 701 iterations; STY at 50 % from rest 81 → 85; GGP at 50 % 9 either way."""
+        new = self.tau * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
         last = self.floor * (0.1 if self.local is not None else 1.0)
         self.tau = new if new > 1.01 * last else 0.0
+
+
+def gain_ratio(alpha: float, s0: float, s_alpha: float) -> float:
+    """ρ of a step α dx of a shifted Newton direction dx = -(K + τD)⁻¹ R: the energy it
+    actually released over what the shifted quadratic model predicted. With s(α) = dx·R(x +
+    α dx) the energy's slope along the line, the trapezoid rule gives the actual change
+    α (s(0) + s(α)) / 2, and the model's is s(0) (α - α²/2) (its curvature dxᵀ(K + τD)dx is
+    -s(0)). ρ > 1: the model was too cautious (the energy still falls at α); ρ < 1/2: the
+    step overshot. A step of α >= 2 counts as ρ = ∞ (the model foresaw no decrease)."""
+    predicted = s0 * (alpha - 0.5 * alpha * alpha)
+    if not predicted < 0.0:
+        return float("inf")
+    return 0.5 * alpha * (s0 + s_alpha) / predicted
 
 
 def _diagonal_positions(K: sp.csr_matrix) -> np.ndarray | None:
@@ -526,8 +540,8 @@ def newton(system, x, lam, tol, factor, opts, norms):
             alpha == 1.0 and rn_new <= opts.reuse_ratio * rn and it < opts.max_iterations // 2
         )
         if alpha >= 1.0 and shift.tau > 0.0:  # a full (or extended) step: trust it more
-            shift.relax()
-            factor.reusable = False  # the next Newton matrix has a smaller shift
+            shift.relax(gain_ratio(alpha, inner(dx, r), inner(dx, r_new)))
+            factor.reusable = False  # the next Newton matrix has another shift
         elif fresh and alpha < 0.1 and shift.tau > 0.0:  # the shifted model was far off
             shift.stiffen()
         memory.add(alpha * dx, r_new - r)
