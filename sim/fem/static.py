@@ -386,7 +386,8 @@ class NewtonShift:
         costs nothing where the tangent is definite: the passive solve from rest keeps its 7
         iterations and 3 factorisations. Factorisations over the ten element-muscle groups
         124 → 114 from rest and 129 → 119 from the passive equilibrium; STY 92 → 81 and
-        88 → 74; the same iterations and equilibria. Solves that start near their
+        88 → 74; the same iterations and equilibria (measured with the tenfold relaxation
+        that :meth:`relax` replaced). Solves that start near their
         equilibrium (an inverse simulation's trials, maneuvers warm-started from a similar
         variant) gain nothing: the patient case's evaluation took 277 factorisations with it
         and 272 without, so it is an option (``NewtonOptions.shift_first``) that
