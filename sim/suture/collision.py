@@ -175,13 +175,18 @@ class WallContact:
             z = np.zeros(0, dtype=np.int64)
             return z, np.zeros(0), np.zeros(0), (z, z, np.zeros(0))
         a, b = np.concatenate(rows_a), np.concatenate(rows_b)
-        d2 = np.einsum("kd,kd->k", p[a] - p[b], p[a] - p[b])
-        w = (1.0 - d2 / self.reach**2) ** 2 * np.maximum(0.0, -np.einsum("kd,kd->k", n[a], n[b]))
+        # a large wound's widened sampling has ~10^6 pairs: each gather and sort counts
+        dp, n_b = p[a] - p[b], n[b]
+        d2 = np.einsum("kd,kd->k", dp, dp)
+        w = (1.0 - d2 / self.reach**2) ** 2 * np.maximum(0.0, -np.einsum("kd,kd->k", n[a], n_b))
         ok = w > 0
-        a, b, w = a[ok], b[ok], w[ok]
-        samples, row = np.unique(a, return_inverse=True)
+        a, b, w, dp, n_b = a[ok], b[ok], w[ok], dp[ok], n_b[ok]
+        present = np.zeros(len(p), dtype=bool)  # np.unique(a, return_inverse=True), unsorted
+        present[a] = True
+        samples = np.flatnonzero(present)
+        row = (np.cumsum(present) - 1)[a]
         W = np.bincount(row, weights=w, minlength=len(samples))
-        signed = np.einsum("kd,kd->k", p[a] - p[b], n[b])
+        signed = np.einsum("kd,kd->k", dp, n_b)
         phi = np.bincount(row, weights=w * signed, minlength=len(samples)) / W
         return samples, phi, np.minimum(1.0, W), (row, b, w / W[row])
 
