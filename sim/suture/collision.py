@@ -181,7 +181,7 @@ class WallContact:
         w = (1.0 - d2 / self.reach**2) ** 2 * np.maximum(0.0, -np.einsum("kd,kd->k", n[a], n_b))
         ok = w > 0
         a, b, w, dp, n_b = a[ok], b[ok], w[ok], dp[ok], n_b[ok]
-        present = np.zeros(len(p), dtype=bool)  # np.unique(a, return_inverse=True), unsorted
+        present = np.zeros(len(p), dtype=bool)  # np.unique(a, return_inverse=True), no sort
         present[a] = True
         samples = np.flatnonzero(present)
         row = (np.cumsum(present) - 1)[a]
