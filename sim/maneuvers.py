@@ -405,9 +405,8 @@ def run_maneuvers(
     import time
 
     variants = tuple(variants) if postop is not None else ()
+    check_variants(variants)
     names = [PREOP] + [v.name for v in variants]
-    if len(set(names)) != len(names):
-        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names)}")
     n_inv = len(maneuvers)
     n_fwd = len(maneuvers) * len(variants) + len(variants)
     total = 3 * n_inv + n_fwd + 1  # an inverse solve costs ~3 forward solves
@@ -488,6 +487,14 @@ def check_maneuvers(maneuvers: Sequence[Maneuver]) -> None:
     names = [m.name for m in maneuvers]
     if len(set(names)) != len(names):
         raise ManeuverError(f"maneuver names repeat: {', '.join(names)}")
+
+
+def check_variants(variants: Sequence[FibrosisVariant]) -> None:
+    """Raises :class:`ManeuverError` when two variants (or one and the pre-op model) share
+    a name."""
+    names = [PREOP] + [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names[1:])}")
 
 
 def asymmetry(distances_mm: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float]]:

@@ -85,13 +85,11 @@ def check(inputs: dict) -> None:
     """The maneuvers and fibrosis variants as the simulation will take them: at least one
     maneuver, no two of one name, no zero target, no two variants of one name."""
     from app.evaluate import maneuvers_of
-    from sim.maneuvers import ManeuverError, check_maneuvers
+    from sim.maneuvers import check_maneuvers, check_variants
 
     maneuvers, variants = maneuvers_of(inputs)
     check_maneuvers(maneuvers)
-    names = [v.name for v in variants]
-    if len(set(names)) != len(names):
-        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names[1:])}")
+    check_variants(variants)
 
 
 def compute(inputs: dict, previous: dict, progress):

@@ -55,6 +55,7 @@ from scipy.spatial import cKDTree
 from sim.fem.dynamics import DynamicSolveError, DynamicsOptions, simulate_adaptive
 from sim.fem.loads import Loads, ScaledForce
 from sim.fem.model import FEModel
+from sim.fem.static import StaticSolveError, solve_static
 from sim.muscle_field import MuscleField
 from sim.suture.close import close_wound
 from sim.suture.collision import WallContact, face_samples, sample_combinations
@@ -271,16 +272,9 @@ shape is then the settled one, and the post-op model counts gravity twice."""
 def unloaded(model: FEModel, terms: tuple, x: np.ndarray, device=None) -> np.ndarray:
     """The equilibrium (N, 3) m of ``model`` under the force ``terms`` alone (e.g. the knots),
     without gravity, from the settled positions ``x``: the sutured tongue relieved of its
-    weight. Raises :class:`DynamicSolveError` when the static solve finds none."""
-    from sim.fem.static import StaticSolveError, solve_static
-
+    weight. Raises :class:`sim.fem.static.StaticSolveError` when there is none."""
     weightless = replace(model, gravity=(0.0, 0.0, 0.0))
-    try:
-        return solve_static(weightless, Loads(forces=tuple(terms)), x0=x, device=device).x
-    except StaticSolveError as exc:
-        raise DynamicSolveError(
-            f"the sutured tongue could not be relieved of gravity: {exc}"
-        ) from exc
+    return solve_static(weightless, Loads(forces=tuple(terms)), x0=x, device=device).x
 
 
 def _converged(states, stalls: list[str]):
@@ -467,8 +461,10 @@ def suture(
     if params.unload_gravity and params.gravity:
         try:
             x = unloaded(model, (knots,), x, device)
-        except DynamicSolveError as exc:  # keep the settled shape, and say so
-            stalls.append(f"{UNLOAD_FAILED}: {exc}")
+        except StaticSolveError as exc:  # keep the settled shape, and say so
+            stalls.append(
+                f"{UNLOAD_FAILED}: the sutured tongue could not be relieved of gravity: {exc}"
+            )
         if _stopped(stop_event):
             return
 
