@@ -5,6 +5,7 @@ import threading
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg  # noqa: F401 - sp.linalg.spsolve
 
 from sim.fem.linear import NotPositiveDefiniteError, SingularMatrixError, SparseFactor
 
@@ -189,3 +190,40 @@ def test_factorisations_are_bitwise_reproducible():
     np.testing.assert_allclose(A @ solutions[0], b, atol=1e-8 * np.linalg.norm(b))
     for x in solutions[1:]:
         np.testing.assert_array_equal(x, solutions[0])
+
+
+def _nearby_definite(n=8, spread=0.5, seed=7):
+    """M (SPD) and A = M + spread · diag(u), u in [0, 1]: the eigenvalues of M^-1 A lie in
+    [1, 1 + spread / λmin(M)] (λmin(M) >= 1 here), so preconditioned CG converges at the
+    rate (√κ - 1) / (√κ + 1) <= 0.1 for spread 0.5."""
+    M = _laplacian(n, 1.0)
+    u = np.random.default_rng(seed).uniform(0.0, 1.0, n**3)
+    return M, (M + spread * sp.diags(u)).tocsr()
+
+
+def test_cg_preconditioned_by_a_nearby_factor_converges_at_its_rate():
+    M, A = _nearby_definite()
+    b = np.random.default_rng(8).standard_normal(A.shape[0])
+    with SparseFactor(symmetric=True) as factor:
+        factor.factorize(M)
+        x = factor.solve_cg(A, b, rtol=1e-6, iterations=20)
+        steps = factor.cg_iterations
+    assert x is not None
+    # CG's bound 2 ((√κ-1)/(√κ+1))^k on the A-norm error, κ <= 1.5: 1e-6 within ~7 steps
+    assert steps <= 9, steps
+    np.testing.assert_allclose(A @ x, b, atol=1e-6 * np.linalg.norm(b))
+    np.testing.assert_allclose(x, sp.linalg.spsolve(A.tocsc(), b), atol=1e-5 * np.abs(x).max())
+
+
+def test_cg_gives_up_on_indefinite_matrices_and_predicted_shortfalls():
+    M, A = _nearby_definite()
+    b = np.random.default_rng(9).standard_normal(A.shape[0])
+    with SparseFactor(symmetric=True) as factor:
+        factor.factorize(M)
+        # M - 6 I is indefinite, and the preconditioned direction M^-1 b leans on M's
+        # smallest eigenvalues (1.2 to 3): its curvature is negative at the first step
+        assert factor.solve_cg((M - 6.0 * sp.eye(M.shape[0])).tocsr(), b, 1e-6, 20) is None
+        assert factor.cg_iterations == 0
+        # at about 0.1 per step, 1e-14 cannot be reached in 5 steps: it stops at the third
+        assert factor.solve_cg(A, b, rtol=1e-14, iterations=5) is None
+        assert factor.cg_iterations == 3

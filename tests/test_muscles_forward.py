@@ -216,3 +216,20 @@ def test_shifting_the_first_tangent_skips_only_the_failed_cholesky_test(model, g
     assert first.iterations == plain.iterations
     np.testing.assert_allclose(first.static.residual_norms, plain.static.residual_norms, rtol=1e-6)
     np.testing.assert_allclose(first.x, plain.x, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("group", ["GGP", "HG"])
+def test_inexact_newton_directions_reach_the_same_equilibrium_with_fewer_factorisations(group):
+    """Conjugate-gradient directions preconditioned by the held factorisation (the
+    default, NewtonOptions.krylov_iterations) replace some factorisations and find the same
+    equilibrium as factorised Newton directions, within the Newton tolerance."""
+    model = voxel_model(141 * MM3)
+    exact = simulate_static(
+        model, {group: 0.5}, options=NewtonOptions(shift_first=True, krylov_iterations=0)
+    )
+    inexact = simulate_static(model, {group: 0.5})
+    assert exact.static.krylov_iterations == 0
+    assert inexact.static.krylov_iterations > 0
+    assert inexact.static.factorizations < exact.static.factorizations
+    assert inexact.static.residual_norms[-1] <= inexact.static.tolerance
+    np.testing.assert_allclose(inexact.x, exact.x, rtol=0, atol=1e-3 * MM)

@@ -41,6 +41,13 @@ factorisations and equilibria (all ten element-muscle groups: 124 factorisations
 way, tips equal to 1 µm)."""
 
 
+KRYLOV_FORCING = 0.1
+"""Largest relative residual of an inexact (conjugate-gradient) Newton direction. The forcing
+term is min(0.1, ‖R‖/‖R₀‖), R₀ the load step's first residual: proportional to ‖R‖ near the
+solution, which keeps Newton's quadratic convergence (Dembo, Eisenstat & Steihaug, SIAM J.
+Numer. Anal. 19, 1982), while far from it a tenth suffices for a direction."""
+
+
 class StaticSolveError(RuntimeError):
     """Newton's method could not find equilibrium; ``load_factor`` is the largest load
     fraction reached, ``residual_norms`` the history."""
@@ -129,7 +136,8 @@ class StaticResult:
     each iteration (the first entry is the initial residual); ``load_factors``: the λ of each
     converged load step; ``tangent``: solves with the tangent at ``x`` (sensitivities);
     ``factorizations`` (attempted, failed Cholesky tests included) and ``assemblies``: the
-    tangent factorisations and assemblies used."""
+    tangent factorisations and assemblies used; ``krylov_iterations``: the conjugate-gradient
+    steps of inexact Newton directions (:func:`newton`)."""
 
     x: np.ndarray
     converged: bool
@@ -141,6 +149,7 @@ class StaticResult:
     tangent: TangentSolver = field(repr=False, compare=False)
     factorizations: int = 0
     assemblies: int = 0
+    krylov_iterations: int = 0
 
     def solve_tangent(
         self, rhs: np.ndarray, transpose: bool = False, rtol: float | None = None
@@ -165,7 +174,9 @@ class NewtonOptions:
     Newton only), not along the whole diagonal; ``shift_first``: shift the first Newton
     matrix of each load step by the smallest local shift instead of testing the plain
     tangent first (:meth:`NewtonShift.start`; for solves with muscles active that start far
-    from their equilibrium).
+    from their equilibrium); ``krylov_iterations``: most conjugate-gradient steps of an
+    inexact Newton direction preconditioned by the held factorisation before the Newton
+    matrix is factorised instead (0: always factorise; see :func:`newton`).
     """
 
     rtol: float = 1e-6
@@ -178,6 +189,7 @@ class NewtonOptions:
     mixed: bool = True
     local_shift: bool = True
     shift_first: bool = False
+    krylov_iterations: int = 12
 
 
 def line_search(residual, x, dx, r0, norm, steps, eta=0.9):
@@ -331,6 +343,16 @@ class NewtonShift:
         out.has_sorted_indices = K.has_sorted_indices
         return out
 
+    def inexact_direction(
+        self, factor: SparseFactor, K, rhs: np.ndarray, rtol: float, iterations: int
+    ) -> np.ndarray | None:
+        """The direction for the current shift by conjugate gradients on the Newton matrix,
+        preconditioned by the factorisation ``factor`` holds (of an earlier Newton matrix),
+        to relative residual ``rtol`` (:meth:`sim.fem.linear.SparseFactor.solve_cg`); None
+        where that fails (then factorise, :meth:`direction`)."""
+        D_local = self.local() if self.local is not None and self.tau > 0.0 else None
+        return factor.solve_cg(self.matrix(K, D_local), rhs, rtol, iterations)
+
     def direction(
         self,
         factor: SparseFactor,
@@ -478,9 +500,20 @@ def newton(system, x, lam, tol, factor, opts, norms):
     instead of 39), one more for TRANS and 5 % more for STY. The iterated pressure
     converges to sκ(θ - 1) with x, so the equilibrium is the same.
 
-    (GMRES on the new Newton matrix preconditioned by the held factorisation was tried and
-    measured at 16 mm^3: it needs about 12 iterations to 1e-3, which cost as much as a
-    factorisation, and it failed on half of the iterations, so it was left out.)
+    Inexact Newton directions: after a full step, an iteration that would factorise first
+    seeks its direction by conjugate gradients on the new (shifted) Newton matrix,
+    preconditioned by the held factorisation of an earlier one, to the forcing term
+    :data:`KRYLOV_FORCING` (at most ``opts.krylov_iterations`` steps; a step costs one
+    single-precision triangular solve, 6 ms at 16 mm^3, against 0.19 s for a
+    factorisation). Where CG meets non-positive curvature (the new matrix is indefinite: the
+    shift must grow) or would not converge in time, the matrix is factorised as before. Not
+    for the first plain (unshifted) Newton matrix after shifted ones: a shifted
+    factorisation preconditions it poorly, and the plain Newton steps should be exact. At
+    16 mm^3 over the 60 solves of ``benchmarks/newton_survey.py``: 598 → 391
+    factorisations, 171 → 145 s; GGP at 50 % from rest 9 → 5 factorisations, 2.4 → 1.9 s.
+    (GMRES to 1e-3 with the same preconditioner had been tried before: about 12 iterations,
+    then 11 ms each, and failures on half of the iterations. CG to a loose forcing term,
+    with the faster solves of the two-level factorisation, pays.)
     """
 
     thetas = LineMemo()
@@ -504,6 +537,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
     if opts.shift_first:
         shift.start()
     memory = SecantMemory(opts.secant_pairs)
+    rn_first, full_step, held_tau = rn, False, None
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
@@ -511,10 +545,25 @@ def newton(system, x, lam, tol, factor, opts, norms):
         if fresh:
             memory.reset()
             K, sym = system.tangent(x, lam, pressure=pressure if opts.mixed else None)
-            try:
-                dx = shift.direction(factor, K, sym, -r.reshape(-1))
-            except SingularMatrixError:
-                return x, False, it
+            dx = None
+            if (
+                opts.krylov_iterations > 0
+                and full_step
+                and sym
+                and factor.ready
+                and factor.symmetric
+                and (shift.tau > 0.0 or held_tau == 0.0)
+            ):
+                forcing = min(KRYLOV_FORCING, rn / rn_first)
+                dx = shift.inexact_direction(
+                    factor, K, -r.reshape(-1), forcing, opts.krylov_iterations
+                )
+            if dx is None:
+                try:
+                    dx = shift.direction(factor, K, sym, -r.reshape(-1))
+                except SingularMatrixError:
+                    return x, False, it
+                held_tau = shift.tau
         elif factor.symmetric:
             dx = memory.apply(-r.reshape(-1), lambda q: factor.solve(q, rtol=DIRECTION_RTOL))
         else:
@@ -527,6 +576,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
             factor.reusable = False
             continue
         alpha, r_new, rn_new = step
+        full_step = alpha >= 1.0
         if opts.mixed and alpha == 1.0:  # the linear model was trusted: its pressure too
             theta, rate = system.ev.volume_rate(x, dx)
             pressure = skappa * (theta + rate - 1.0)
@@ -612,6 +662,7 @@ def solve_static(
                 break
     finally:
         attempts = factor.factorizations + factor.failures
+        krylov = factor.cg_iterations
         kept = keep_factor and done >= 1.0 and factor.ready
         if not kept:
             factor.release()
@@ -627,4 +678,5 @@ def solve_static(
         tangent=TangentSolver(system, x, nearby=factor if kept else None),
         factorizations=attempts,
         assemblies=system.assemblies,
+        krylov_iterations=krylov,
     )
