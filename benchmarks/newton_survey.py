@@ -6,8 +6,9 @@ rest took 17, 9, 14 and 12 factorisations with the first shift at 0.6, 1, 2 and 
 change is judged on this survey's totals, never on one solve: each element-muscle group
 (and, with ``--strings``, STY) at each excitation level, from rest and from the passive
 equilibrium, at 16 mm^3 unless ``--element-volume`` says otherwise. Prints per solve the
-factorisations (failed Cholesky tests included), Newton iterations and seconds, and the
-totals; a solve without equilibrium counts as failed.
+factorisations (failed Cholesky tests included), Newton iterations, conjugate-gradient
+steps of inexact Newton directions and seconds, and the totals; a solve without equilibrium
+counts as failed.
 
     python benchmarks/newton_survey.py [--element-volume 16] [--levels 0.4,0.5,0.6] [--strings]
 """
@@ -43,6 +44,7 @@ def main() -> None:
                     row = {
                         "factorizations": res.static.factorizations,
                         "iterations": res.iterations,
+                        "krylov_iterations": res.static.krylov_iterations,
                     }
                 except MuscleSolveError as exc:
                     row = {"failed": str(exc)[:200]}
@@ -58,6 +60,7 @@ def main() -> None:
                 "failed": len(solves) - len(done),
                 "total_factorizations": sum(s["factorizations"] for s in done),
                 "total_iterations": sum(s["iterations"] for s in done),
+                "total_krylov_iterations": sum(s["krylov_iterations"] for s in done),
                 "total_seconds": sum(s["seconds"] for s in solves),
                 "by_start": {
                     name: sum(s["factorizations"] for s in done if s["start"] == name)

@@ -66,7 +66,7 @@ class Discretization:
         self._bc_zero = ~(self.free_dofs[rows] & self.free_dofs[self.indices])
         self._bc_diag = np.flatnonzero(self._bc_zero & (rows == self.indices))
         self._device_arrays: dict[str, kernels.HexArrays] = {}
-        self._laplacian: tuple[np.ndarray, np.ndarray] | None = None  # built on first use
+        self._laplacian: sp.csr_matrix | None = None  # built on first use
         self._lock = threading.Lock()
 
     def _build_pattern(self, hexes: np.ndarray, n: int) -> None:
@@ -113,17 +113,22 @@ class Discretization:
         if w.shape != self.rest_volume.shape:
             raise ValueError(f"weights must be ({len(self.rest_volume)},), got {w.shape}")
         with self._lock:
-            if self._laplacian is None:
+            if self._laplacian is None:  # values = S w: S (nnz, E), fixed DOFs' rows empty
+                e = len(self.wdv)
                 lap = np.einsum("eq,eqai,eqbi->eab", self.wdv, self.grads, self.grads)
                 i = np.arange(3)
                 pos = self.base[:, :, :, None] + self.stride[:, :, None, None] * i + i
-                self._laplacian = (lap.reshape(len(lap), 64), pos.reshape(len(lap), 192))
-            lap, pos = self._laplacian
-        values = np.bincount(
-            pos.ravel(), weights=np.repeat(w[:, None] * lap, 3, axis=1).ravel(), minlength=self.nnz
-        )
-        values[self._bc_zero] = 0.0
-        return self.matrix(values)
+                rows = pos.reshape(e, 192)
+                keep = ~self._bc_zero[rows]
+                self._laplacian = sp.csr_matrix(
+                    (
+                        np.repeat(lap.reshape(e, 64), 3, axis=1)[keep],
+                        (rows[keep], np.broadcast_to(np.arange(e)[:, None], rows.shape)[keep]),
+                    ),
+                    shape=(self.nnz, e),
+                )
+            S = self._laplacian
+        return self.matrix(S @ w)
 
     def apply_dirichlet(self, values: np.ndarray) -> np.ndarray:
         """Values (nnz,) with the rows and columns of fixed DOFs replaced by identity ones."""
