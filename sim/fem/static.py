@@ -507,10 +507,12 @@ def newton(system, x, lam, tol, factor, opts, norms):
     single-precision triangular solve, 6 ms at 16 mm^3, against 0.19 s for a
     factorisation). Where CG meets non-positive curvature (the new matrix is indefinite: the
     shift must grow) or would not converge in time, the matrix is factorised as before. Not
-    for the first plain (unshifted) Newton matrix after shifted ones: a shifted
-    factorisation preconditions it poorly, and the plain Newton steps should be exact. At
-    16 mm^3 over the 60 solves of ``benchmarks/newton_survey.py``: 598 → 391
-    factorisations, 171 → 145 s; GGP at 50 % from rest 9 → 5 factorisations, 2.4 → 1.9 s.
+    for the first plain (unshifted) Newton matrix after one shifted by the smallest local
+    shift (``NewtonShift.floor``) or more: such a factorisation preconditions it poorly. At
+    16 mm^3 over the 60 solves of ``benchmarks/newton_survey.py``: 598 → 380
+    factorisations, 171 → 151 s (→ 362 and 137 s with CG allowed after a factorisation
+    shifted by less than the floor; before, only after an unshifted one); GGP at 50 % from
+    rest 9 → 5 factorisations, 2.4 → 1.9 s.
     (GMRES to 1e-3 with the same preconditioner had been tried before: about 12 iterations,
     then 11 ms each, and failures on half of the iterations. CG to a loose forcing term,
     with the faster solves of the two-level factorisation, pays.)
@@ -552,7 +554,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
                 and sym
                 and factor.ready
                 and factor.symmetric
-                and (shift.tau > 0.0 or held_tau == 0.0)
+                and (shift.tau > 0.0 or held_tau < shift.floor)
             ):
                 forcing = min(KRYLOV_FORCING, rn / rn_first)
                 dx = shift.inexact_direction(
