@@ -297,3 +297,29 @@ def test_gain_ratio_is_exact_on_a_quadratic_energy_and_drives_the_shift():
     shift.tau = 0.08  # a third of it is below a tenth of the floor (0.03)
     shift.relax(1.0)
     assert shift.tau == 0.0
+
+
+def test_newton_from_a_factorisation_held_over_from_an_earlier_load_step():
+    """A load step starts with the factorisation the last one left (its shift unknown to
+    this step). A chord step with it, then the first fresh plain Newton matrix, which
+    inexact Newton may not precondition with a factorisation of unknown shift: it is
+    factorised, and the step converges to the solver's own equilibrium."""
+    from sim.fem.assembly import Evaluator
+    from sim.fem.equilibrium import EquilibriumSystem
+    from sim.fem.linear import SparseFactor
+    from sim.fem.static import newton
+
+    model = _cantilever((8, 2, 2)).with_gravity((0.0, 0.0, -0.1))  # nearly linear: full steps
+    reference = solve_static(model, options=NewtonOptions(rtol=1e-10))
+    system = EquilibriumSystem(Evaluator(model), Loads())
+    x0 = model.mesh.nodes.copy()
+    with SparseFactor(symmetric=True) as factor:
+        factor.factorize(system.tangent(x0, 0.5)[0])  # "the last load step's" at λ = 1/2
+        factor.reusable = True
+        norms = []
+        x, ok, _ = newton(
+            system, x0, 1.0, reference.tolerance, factor, NewtonOptions(reuse_ratio=0.0), norms
+        )
+        assert factor.factorizations >= 2  # the held one and at least one fresh
+    assert ok
+    np.testing.assert_allclose(x, reference.x, rtol=0, atol=1e-9)

@@ -539,7 +539,8 @@ def newton(system, x, lam, tol, factor, opts, norms):
     if opts.shift_first:
         shift.start()
     memory = SecantMemory(opts.secant_pairs)
-    rn_first, full_step, held_tau = rn, False, None
+    rn_first, full_step = rn, False
+    held_tau = None  # the shift of the held factorisation (None: an earlier load step's)
     for it in range(1, opts.max_iterations + 1):
         if rn <= tol:
             return x, True, it - 1
@@ -554,7 +555,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
                 and sym
                 and factor.ready
                 and factor.symmetric
-                and (shift.tau > 0.0 or held_tau < shift.floor)
+                and (shift.tau > 0.0 or (held_tau is not None and held_tau < shift.floor))
             ):
                 forcing = min(KRYLOV_FORCING, rn / rn_first)
                 dx = shift.inexact_direction(
