@@ -466,6 +466,7 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
             Image.fromarray(shown).save(path)
     finally:
         other.close()
+    page.call("Page.bringToFront")  # a background tab may not repaint (one CI run timed out)
 
     # undo the resection from the page: the post-op tongue goes, the plan is one step shorter
     page.click(*wait_for(lambda: page.centre_of("Undo last step", "button"), "the Undo button"))
