@@ -215,15 +215,37 @@ def test_cg_preconditioned_by_a_nearby_factor_converges_at_its_rate():
     np.testing.assert_allclose(x, sp.linalg.spsolve(A.tocsc(), b), atol=1e-5 * np.abs(x).max())
 
 
-def test_cg_gives_up_on_indefinite_matrices_and_predicted_shortfalls():
+def test_cg_proves_indefinite_matrices_and_gives_up_on_predicted_shortfalls():
     M, A = _nearby_definite()
     b = np.random.default_rng(9).standard_normal(A.shape[0])
     with SparseFactor(symmetric=True) as factor:
         factor.factorize(M)
         # M - 6 I is indefinite, and the preconditioned direction M^-1 b leans on M's
         # smallest eigenvalues (1.2 to 3): its curvature is negative at the first step
-        assert factor.solve_cg((M - 6.0 * sp.eye(M.shape[0])).tocsr(), b, 1e-6, 20) is None
+        with pytest.raises(NotPositiveDefiniteError, match="non-positive curvature"):
+            factor.solve_cg((M - 6.0 * sp.eye(M.shape[0])).tocsr(), b, 1e-6, 20)
         assert factor.cg_iterations == 0
         # at about 0.1 per step, 1e-14 cannot be reached in 5 steps: it stops at the third
         assert factor.solve_cg(A, b, rtol=1e-14, iterations=5) is None
         assert factor.cg_iterations == 3
+
+
+def test_an_indefinite_newton_matrix_found_by_cg_grows_the_shift_as_a_failed_cholesky_would():
+    """NewtonShift.inexact_direction: CG's proof of indefiniteness moves τ as a failed
+    Cholesky test does in NewtonShift.direction, so that test is skipped: ten times more,
+    or back to the last shift that was definite where τ had relaxed below it."""
+    from sim.fem.static import NewtonShift
+
+    M, _ = _nearby_definite()
+    K = (M - 6.0 * sp.eye(M.shape[0])).tocsr()
+    b = np.random.default_rng(10).standard_normal(M.shape[0])
+    with SparseFactor(symmetric=True) as factor:
+        factor.factorize(M)
+        shift = NewtonShift(max_step=1.0)  # the diagonal shift, τ |diag K|
+        shift.tau = 1e-3
+        assert shift.inexact_direction(factor, K, b, 1e-6, 12) is None
+        np.testing.assert_allclose(shift.tau, 1e-2)
+        shift.good = 1.0
+        assert shift.inexact_direction(factor, K, b, 1e-6, 12) is None
+        assert shift.tau == 1.0
+        assert factor.factorizations == 1  # no Cholesky test was spent

@@ -464,10 +464,11 @@ class SparseFactor:
     ) -> np.ndarray | None:
         """A^-1 b (b (n,)) for a symmetric positive definite A near the factorised matrix, by
         conjugate gradients preconditioned by the factorisation (its raw solves, unrefined),
-        to relative residual ``rtol`` within ``iterations`` steps; None where A shows a
-        direction of non-positive curvature (it is not definite), or as soon as the mean
+        to relative residual ``rtol`` within ``iterations`` steps; None as soon as the mean
         rate of the residual so far would not reach ``rtol`` in the steps left (then
-        factorise A). Adds the steps taken to :attr:`cg_iterations`.
+        factorise A). Raises :class:`NotPositiveDefiniteError` where A shows a direction p
+        of non-positive curvature pᵀAp (a proof that A is not positive definite). Adds the
+        steps taken to :attr:`cg_iterations`.
 
         Written out rather than taken from ``scipy.sparse.linalg.cg``, which can neither stop
         at non-positive curvature nor on a predicted shortfall, and whose dot products go
@@ -486,7 +487,9 @@ class SparseFactor:
             q = A @ p
             curvature = _dot(p, q)
             if not curvature > 0.0:
-                return None
+                raise NotPositiveDefiniteError(
+                    f"conjugate gradients met non-positive curvature {curvature:.3g}"
+                )
             a = rz / curvature
             x += a * p
             r -= a * q

@@ -349,9 +349,32 @@ class NewtonShift:
         """The direction for the current shift by conjugate gradients on the Newton matrix,
         preconditioned by the factorisation ``factor`` holds (of an earlier Newton matrix),
         to relative residual ``rtol`` (:meth:`sim.fem.linear.SparseFactor.solve_cg`); None
-        where that fails (then factorise, :meth:`direction`)."""
+        where that fails (then factorise, :meth:`direction`). Where CG meets a direction of
+        non-positive curvature, the matrix is not positive definite, so τ grows as after a
+        failed Cholesky test, and :meth:`direction` skips that test (up to a whole
+        factorisation where the negative pivot comes late; once in the 60 solves of
+        ``benchmarks/newton_survey.py``: 362 → 361 factorisations)."""
         D_local = self.local() if self.local is not None and self.tau > 0.0 else None
-        return factor.solve_cg(self.matrix(K, D_local), rhs, rtol, iterations)
+        try:
+            return factor.solve_cg(self.matrix(K, D_local), rhs, rtol, iterations)
+        except NotPositiveDefiniteError:
+            if self.tau > 0.0:
+                self._grow()
+            elif self.local is not None:  # (the diagonal shift keeps its LDLᵀ plain step)
+                self.tau = self.floor
+            return None
+
+    def _grow(self) -> bool:
+        """τ after its Newton matrix proved indefinite: back to the last definite shift
+        where τ had relaxed below it, else ten times more; False (τ unchanged) at the
+        ceiling."""
+        if self.tau >= self.ceiling:
+            return False
+        if self.good is not None and self.tau < 0.99 * self.good:
+            self.tau = self.good  # relaxed too far: back to the last definite shift
+        else:
+            self.tau = 10.0 * self.tau
+        return True
 
     def direction(
         self,
@@ -386,15 +409,11 @@ class NewtonShift:
                 self.good = self.tau
                 return factor.solve(rhs, rtol=rtol)
             except NotPositiveDefiniteError:
-                if self.tau >= self.ceiling:
+                if not self._grow():
                     if self.local is None:
                         break
                     self._use_diagonal()  # the stresses do not explain the negative stiffness
                     D_local = None
-                elif self.good is not None and self.tau < 0.99 * self.good:
-                    self.tau = self.good  # relaxed too far: back to the last definite shift
-                else:
-                    self.tau = 10.0 * self.tau
         self.tau = 0.0  # no shift makes it definite: the plain tangent, factorised as it is
         factor.factorize(K, symmetric=True, definite=False)
         return factor.solve(rhs, rtol=rtol)
