@@ -228,6 +228,10 @@ def test_cg_proves_indefinite_matrices_and_gives_up_on_predicted_shortfalls():
         # at about 0.1 per step, 1e-14 cannot be reached in 5 steps: it stops at the third
         assert factor.solve_cg(A, b, rtol=1e-14, iterations=5) is None
         assert factor.cg_iterations == 3
+        # nothing to solve: zero, without a step (whose curvature would be 0)
+        np.testing.assert_array_equal(factor.solve_cg(A, np.zeros_like(b), 1e-6, 5), 0.0)
+        with pytest.raises(ValueError, match="rtol"):
+            factor.solve_cg(A, b, rtol=0.0, iterations=5)
 
 
 def test_an_indefinite_newton_matrix_found_by_cg_grows_the_shift_as_a_failed_cholesky_would():

@@ -477,8 +477,13 @@ class SparseFactor:
         if self._active is None:
             raise RuntimeError("no factorisation: call factorize() first")
         b = np.asarray(b, dtype=np.float64).ravel()
-        target = rtol * float(np.sqrt(_dot(b, b)))
+        if not rtol > 0.0:
+            raise ValueError(f"rtol must be > 0, got {rtol!r}")
+        size = float(np.sqrt(_dot(b, b)))
+        target = rtol * size
         x = np.zeros_like(b)
+        if size == 0.0:
+            return x
         r = b.copy()
         z = self._active.solve(r[:, None])[:, 0]
         p = z.copy()
@@ -497,7 +502,7 @@ class SparseFactor:
             norm = float(np.sqrt(_dot(r, r)))
             if norm <= target:
                 return x if np.all(np.isfinite(x)) else None
-            rate = (norm / target * rtol) ** (1.0 / step)  # mean reduction per step so far
+            rate = (norm / size) ** (1.0 / step)  # mean reduction per step so far
             if step >= 3 and not norm * rate ** (iterations - step) <= target:
                 return None  # (CG's residual falls unevenly: judged from the third step)
             z = self._active.solve(r[:, None])[:, 0]
