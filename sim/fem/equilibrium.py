@@ -13,14 +13,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
-from sim.fem.linear import is_symmetric
+from sim.fem.linear import inner, is_symmetric
 from sim.fem.loads import Loads, term_force
-
-
-def inner(a: np.ndarray, b: np.ndarray) -> float:
-    """Σ a·b over all entries, without BLAS (whose threads only wait on busy shared cores:
-    a 24k-entry dot took 20 ms there)."""
-    return float(np.einsum("i,i->", np.ravel(a), np.ravel(b)))
 
 
 def force_norm(r: np.ndarray) -> float:

@@ -451,10 +451,8 @@ class SparseFactor:
                 first = worst
             elif not worst < last:
                 return None  # diverging
-            else:
-                rate = (worst / first) ** (1.0 / step)
-                if worst * rate ** (iterations - step) > rtol:
-                    return None  # too slow: factorising A is cheaper
+            elif _falls_short(worst, first, step, iterations - step, rtol):
+                return None  # too slow: factorising A is cheaper
             last = worst
             x = x + self._active.solve(r)
         return None
@@ -472,14 +470,13 @@ class SparseFactor:
 
         Written out rather than taken from ``scipy.sparse.linalg.cg``, which can neither stop
         at non-positive curvature nor on a predicted shortfall, and whose dot products go
-        through BLAS threads that only wait on busy shared cores (see
-        :func:`sim.fem.equilibrium.inner`)."""
+        through BLAS threads that only wait on busy shared cores (see :func:`inner`)."""
         if self._active is None:
             raise RuntimeError("no factorisation: call factorize() first")
         b = np.asarray(b, dtype=np.float64).ravel()
         if not rtol > 0.0:
             raise ValueError(f"rtol must be > 0, got {rtol!r}")
-        size = float(np.sqrt(_dot(b, b)))
+        size = float(np.sqrt(inner(b, b)))
         target = rtol * size
         x = np.zeros_like(b)
         if size == 0.0:
@@ -487,10 +484,10 @@ class SparseFactor:
         r = b.copy()
         z = self._active.solve(r[:, None])[:, 0]
         p = z.copy()
-        rz = _dot(r, z)
+        rz = inner(r, z)
         for step in range(1, iterations + 1):
             q = A @ p
-            curvature = _dot(p, q)
+            curvature = inner(p, q)
             if not curvature > 0.0:
                 raise NotPositiveDefiniteError(
                     f"conjugate gradients met non-positive curvature {curvature:.3g}"
@@ -499,14 +496,13 @@ class SparseFactor:
             x += a * p
             r -= a * q
             self.cg_iterations += 1
-            norm = float(np.sqrt(_dot(r, r)))
+            norm = float(np.sqrt(inner(r, r)))
             if norm <= target:
                 return x if np.all(np.isfinite(x)) else None
-            rate = (norm / size) ** (1.0 / step)  # mean reduction per step so far
-            if step >= 3 and not norm * rate ** (iterations - step) <= target:
+            if step >= 3 and _falls_short(norm, size, step, iterations - step, target):
                 return None  # (CG's residual falls unevenly: judged from the third step)
             z = self._active.solve(r[:, None])[:, 0]
-            rz, rz_old = _dot(r, z), rz
+            rz, rz_old = inner(r, z), rz
             p = z + (rz / rz_old) * p
         return None
 
@@ -541,9 +537,17 @@ class SparseFactor:
             pass
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    """a·b of two flat arrays, without BLAS threads."""
-    return float(np.einsum("i,i->", a, b))
+def inner(a: np.ndarray, b: np.ndarray) -> float:
+    """Σ a·b over all entries, without BLAS (whose threads only wait on busy shared cores:
+    a 24k-entry dot took 20 ms there)."""
+    return float(np.einsum("i,i->", np.ravel(a), np.ravel(b)))
+
+
+def _falls_short(now: float, start: float, done: int, left: int, target: float) -> bool:
+    """Whether an iteration whose residual fell from ``start`` to ``now`` in ``done`` steps
+    would, at that mean rate, still be above ``target`` after ``left`` more."""
+    rate = (now / start) ** (1.0 / done)
+    return not now * rate**left <= target
 
 
 def _column_norms(a: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.fem.equilibrium import inner
+from sim.fem.linear import inner
 
 
 class SecantMemory:

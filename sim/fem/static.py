@@ -21,11 +21,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from sim.fem.assembly import Evaluator
-from sim.fem.equilibrium import EquilibriumSystem, force_norm, inner
+from sim.fem.equilibrium import EquilibriumSystem, force_norm
 from sim.fem.linear import (
     NotPositiveDefiniteError,
     SingularMatrixError,
     SparseFactor,
+    inner,
     same_pattern,
 )
 from sim.fem.loads import Loads
