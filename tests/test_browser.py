@@ -35,15 +35,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(condition, what: str, timeout: float = TIMEOUT, every: float = 0.2):
-    """Poll ``condition()`` until it returns neither None nor False; fail naming ``what``."""
+def wait_for(condition, what, timeout: float = TIMEOUT, every: float = 0.2):
+    """Poll ``condition()`` until it returns neither None nor False; fail naming ``what`` (a
+    string, or a function that says what was seen by then)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         value = condition()
         if value is not None and value is not False:
             return value
         time.sleep(every)
-    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+    pytest.fail(
+        f"timed out after {timeout:.0f} s waiting for {what if isinstance(what, str) else what()}"
+    )
 
 
 class Page:
@@ -248,7 +251,7 @@ def changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
     return float((np.abs(a[:, :w].astype(int) - b[:, :w].astype(int)).sum(axis=2) > 30).mean())
 
 
-def screenshot_when(page: Page, condition, what: str) -> np.ndarray:
+def screenshot_when(page: Page, condition, what) -> np.ndarray:
     def probe():
         rgb = page.screenshot()[0]
         return rgb if condition(rgb) else None
@@ -257,9 +260,18 @@ def screenshot_when(page: Page, condition, what: str) -> np.ndarray:
 
 
 def close_notifications(page: Page) -> None:
-    page.evaluate(
-        "document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
-    )
+    """Close the notifications (top left, over the canvas) and wait until they are gone from the
+    page, so that a screenshot taken next shows none of them, not even fading out."""
+
+    def gone() -> bool:
+        return not page.evaluate(
+            "document.querySelectorAll('.mantine-Notification-closeButton')"
+            ".forEach(b => b.click());"
+            "document.querySelectorAll('.mantine-Notification-root').length"
+        )
+
+    wait_for(gone, "the notifications to close")
+    time.sleep(0.3)  # a frame or two for the canvas beneath to be shown again
 
 
 def stream_two_frames(view) -> dict:
@@ -440,7 +452,7 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         # on to the post-op model: the same plan at 141 mm^3 with a short suture and the
         # post-op model (7 mm of fibrosis, x 6) loaded; its fibrotic elements show grey
         close_notifications(other)
-        loaded = other.screenshot()[0]
+        seen_before = grey_mask(other.screenshot()[0]).mean()
         case = with_element_volume(view.session.plan(), 141.0)
         case["steps"] += [
             {"step": "suture", "inputs": {"pull_steps": 3, "settle_seconds": 0.3}},
@@ -457,10 +469,14 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         assert second.scene.get_handle_by_name("/postop/model/tongue").visible
         assert second.panel.element_volume.value == "141"
         close_notifications(other)
+        seen = []  # the grey fractions, for the message if they never rise
         shown = screenshot_when(
             other,
-            lambda s: grey_mask(s).mean() > grey_mask(loaded).mean() + 0.0005,
-            "the grey fibrotic elements on screen",
+            lambda s: seen.append(grey_mask(s).mean()) or seen[-1] > seen_before + 0.0005,
+            lambda: (
+                f"the grey fibrotic elements on screen (grey fraction {seen_before:.5f} "
+                f"before, lately {', '.join(f'{g:.5f}' for g in seen[-3:])})"
+            ),
         )
         if path := os.environ.get("GLOSSPLAN_POSTOP_SCREENSHOT"):
             Image.fromarray(shown).save(path)
