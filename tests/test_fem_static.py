@@ -323,3 +323,20 @@ def test_newton_from_a_factorisation_held_over_from_an_earlier_load_step():
         assert factor.factorizations >= 2  # the held one and at least one fresh
     assert ok
     np.testing.assert_allclose(x, reference.x, rtol=0, atol=1e-9)
+
+
+def test_krylov_forcing_caps_and_never_oversolves():
+    """The forcing term of an inexact Newton direction: min(0.1, ‖R‖/‖R₀‖) away from the
+    solution; near it, never so small that the linear model's residual (forcing × ‖R‖) would
+    fall below half the convergence tolerance (solving further buys nothing)."""
+    from sim.fem.static import KRYLOV_FORCING, krylov_forcing
+
+    tol = 1e-6
+    np.testing.assert_allclose(krylov_forcing(5.0, 10.0, tol), KRYLOV_FORCING)  # far: capped
+    np.testing.assert_allclose(krylov_forcing(1e-2, 10.0, tol), 1e-3)  # ‖R‖/‖R₀‖
+    np.testing.assert_allclose(krylov_forcing(1e-5, 10.0, tol), 0.05)  # 0.5 tol/‖R‖
+    for rn in np.geomspace(1e-6, 10.0, 50):
+        eta = krylov_forcing(rn, 10.0, tol)
+        assert 0.0 < eta <= KRYLOV_FORCING
+        assert eta * rn >= 0.5 * tol * (1 - 1e-12) or eta == KRYLOV_FORCING
+        assert eta >= min(KRYLOV_FORCING, rn / 10.0)  # only ever looser than before

@@ -44,9 +44,20 @@ way, tips equal to 1 µm)."""
 
 KRYLOV_FORCING = 0.1
 """Largest relative residual of an inexact (conjugate-gradient) Newton direction. The forcing
-term is min(0.1, ‖R‖/‖R₀‖), R₀ the load step's first residual: proportional to ‖R‖ near the
-solution, which keeps Newton's quadratic convergence (Dembo, Eisenstat & Steihaug, SIAM J.
-Numer. Anal. 19, 1982), while far from it a tenth suffices for a direction."""
+term (:func:`krylov_forcing`) is min(0.1, ‖R‖/‖R₀‖), R₀ the load step's first residual:
+proportional to ‖R‖ near the solution, which keeps Newton's quadratic convergence (Dembo,
+Eisenstat & Steihaug, SIAM J. Numer. Anal. 19, 1982), while far from it a tenth suffices for
+a direction; in the last iteration it is loosened to what the tolerance needs."""
+
+
+def krylov_forcing(rn: float, rn_first: float, tol: float) -> float:
+    """The relative residual to which an inexact Newton direction is solved at ‖R‖ = ``rn``:
+    min(:data:`KRYLOV_FORCING`, ‖R‖/‖R₀‖), but never below 0.5 tol/‖R‖, where the linear
+    model's residual is half the convergence tolerance ``tol``: solving more accurately than
+    that only costs conjugate-gradient steps the iteration does not need (the safeguard
+    against oversolving of Kelley, Iterative Methods for Linear and Nonlinear Equations,
+    SIAM 1995, eq. 6.20)."""
+    return min(KRYLOV_FORCING, max(rn / rn_first, 0.5 * tol / rn))
 
 
 class StaticSolveError(RuntimeError):
@@ -523,7 +534,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
     Inexact Newton directions: after a full step, an iteration that would factorise first
     seeks its direction by conjugate gradients on the new (shifted) Newton matrix,
     preconditioned by the held factorisation of an earlier one, to the forcing term
-    :data:`KRYLOV_FORCING` (at most ``opts.krylov_iterations`` steps; a step costs one
+    :func:`krylov_forcing` (at most ``opts.krylov_iterations`` steps; a step costs one
     single-precision triangular solve, 6 ms at 16 mm^3, against 0.19 s for a
     factorisation). Where CG meets non-positive curvature (the new matrix is indefinite: the
     shift must grow) or would not converge in time, the matrix is factorised as before. Not
@@ -533,6 +544,9 @@ def newton(system, x, lam, tol, factor, opts, norms):
     factorisations, 171 → 151 s (→ 362 and 137 s with CG allowed after a factorisation
     shifted by less than the floor; before, only after an unshifted one); GGP at 50 % from
     rest 9 → 5 factorisations, 2.4 → 1.9 s.
+    The safeguard against oversolving in :func:`krylov_forcing` saved 3 of 116
+    factorisations over the ten groups at 50 % from rest and from the passive state (the last
+    iteration of HG and IL from rest, one from the passive state; the same equilibria).
     (GMRES to 1e-3 with the same preconditioner had been tried before: about 12 iterations,
     then 11 ms each, and failures on half of the iterations. CG to a loose forcing term,
     with the faster solves of the two-level factorisation, pays.)
@@ -577,7 +591,7 @@ def newton(system, x, lam, tol, factor, opts, norms):
                 and factor.symmetric
                 and (shift.tau > 0.0 or (held_tau is not None and held_tau < shift.floor))
             ):
-                forcing = min(KRYLOV_FORCING, rn / rn_first)
+                forcing = krylov_forcing(rn, rn_first, tol)
                 dx = shift.inexact_direction(
                     factor, K, -r.reshape(-1), forcing, opts.krylov_iterations
                 )
