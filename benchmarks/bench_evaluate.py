@@ -14,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import Watch  # benchmarks/machine.py (run as a script: its folder is on the path)
+
 CASE = Path(__file__).resolve().parents[1] / "cases" / "patient_t1_right.json"
 
 
@@ -27,14 +29,15 @@ def main() -> None:
 
     case = load_case(args.case)
     runs = []
-    for _ in range(args.repeats):
-        with tempfile.TemporaryDirectory() as out:
-            t = time.perf_counter()
-            evaluation = evaluate_case(case, args.element_volume)
-            paths = write_outputs(evaluation, out)
-            total = time.perf_counter() - t
-            results = json.loads(Path(paths["results.json"]).read_text())
-        runs.append((total, results))
+    with Watch() as watch:
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as out:
+                t = time.perf_counter()
+                evaluation = evaluate_case(case, args.element_volume)
+                paths = write_outputs(evaluation, out)
+                total = time.perf_counter() - t
+                results = json.loads(Path(paths["results.json"]).read_text())
+            runs.append((total, results))
     totals = [t for t, _ in runs]
     last = runs[-1][1]
     print(
@@ -50,6 +53,7 @@ def main() -> None:
                 "stages_seconds": [r["stages"] for _, r in runs],
                 "travelled_distance_mm": last["maneuvers"],
                 "goal_seconds": 180.0 if args.element_volume == 16.0 else None,
+                "machine_state": watch.record(),
             },
             indent=2,
         )

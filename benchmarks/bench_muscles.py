@@ -22,6 +22,8 @@ import platform
 import statistics
 import time
 
+from machine import Watch  # benchmarks/machine.py (run as a script: its folder is on the path)
+
 
 def run_case(kind: str, element_volume_mm3: float, muscle: str, device: str, repeats: int):
     from sim.fem.kernels import ensure_device
@@ -69,6 +71,15 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="141 mm^3 instead of 16 (for CI)")
     args = p.parse_args()
     volume = 141.0 if args.quick else 16.0
+    with Watch() as watch:
+        cases = {
+            f"reference_{args.muscle}": run_case(
+                "reference", 0.0, args.muscle, args.device, args.repeats
+            ),
+            f"voxel{volume:g}_{args.muscle}": run_case(
+                "voxel", volume, args.muscle, args.device, args.repeats
+            ),
+        }
     out = {
         "benchmark": "muscles",
         "device": args.device,
@@ -76,15 +87,9 @@ def main() -> None:
         "cpus": os.cpu_count(),
         "muscle": args.muscle,
         "excitation": 0.5,
-        "cases": {
-            f"reference_{args.muscle}": run_case(
-                "reference", 0.0, args.muscle, args.device, args.repeats
-            ),
-            f"voxel{volume:g}_{args.muscle}": run_case(
-                "voxel", volume, args.muscle, args.device, args.repeats
-            ),
-        },
+        "cases": cases,
         "goal_s": {f"voxel16_{args.muscle}": 2.0},
+        "machine_state": watch.record(),
     }
     print(json.dumps(out, indent=2))
 
