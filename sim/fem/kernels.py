@@ -475,10 +475,11 @@ def tangent_kernel(
         for a in range(8):  # copies the array's descriptor)
             G[a] = h.grads[e, q, a]
             bv[a] = bv[a] + wJ * (g * G[a])
-        # Ke[3a+i, 3b+j] += Σ_kl ∇N_a[k] A[3i+k, 3j+l] ∇N_b[l] = ∇N_a · (A_ij ∇N_b), with the
-        # nine 3x3 blocks A_ij taken out of A once per point: fixed-size products, which the
-        # compiler lays out flat, instead of A's entries read at computed indices for each of
-        # the 24 directions (the tangent kernel 25 % faster, the same values bit for bit)
+        # Ke[3a+i, 3b+j] += Σ_kl ∇N_a[k] A[3i+k, 3j+l] ∇N_b[l] = ∇N_a · (A_ij ∇N_b) (A is
+        # symmetric), with the nine 3x3 blocks A_ij taken out of A once per point:
+        # fixed-size products, which the compiler lays out flat, instead of A's entries read
+        # at computed indices for each of the 24 directions (the kernel 25 % faster on one
+        # CPU thread, the same values bit for bit)
         A00 = block33(A, 0, 0)
         A01 = block33(A, 0, 1)
         A02 = block33(A, 0, 2)
