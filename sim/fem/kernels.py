@@ -184,6 +184,24 @@ def stretch_gradient(F: wp.mat33d, g: wp.mat33d, j13: f64, a0: wp.vec3d):
 
 
 @wp.func
+def block33(A: mat99d, i: int, j: int):
+    """The 3x3 block [3i+k, 3j+l] (k, l < 3) of a 9x9 tangent."""
+    r = 3 * i
+    c = 3 * j
+    return wp.mat33d(
+        A[r, c],
+        A[r, c + 1],
+        A[r, c + 2],
+        A[r + 1, c],
+        A[r + 1, c + 1],
+        A[r + 1, c + 2],
+        A[r + 2, c],
+        A[r + 2, c + 1],
+        A[r + 2, c + 2],
+    )
+
+
+@wp.func
 def mr_tangent(st: MRPoint, m: MaterialParams, s: f64, pJ: f64):
     """The material tangent of s P_mr + pJ F^-T (the scaled Mooney-Rivlin stress and the
     pressure's volumetric stress) as a symmetric 9x9 matrix, entry [3i+k, 3j+l] =
@@ -225,24 +243,31 @@ def mr_tangent(st: MRPoint, m: MaterialParams, s: f64, pJ: f64):
     alpha = f64(2.0) * a1 + f64(2.0) * st.I1 * a2  # δij δkl
     beta = f64(2.0) * third * st.I1 * a1 + f64(4.0) * third * st.I2 * a2 - pJ  # g_il g_jk
     gamma = f64(-2.0) * a2  # δij C_lk, F_il F_jk and B_ij δkl
+    # the 3x3 block (i, j) of entries [3i+k, 3j+l], with X = (F, g, ∂I2) and Z_m = Σ_n S_mn X_n:
+    # Σ_m Z_m[i] ⊗ X_m[j] + β g[j] ⊗ g[i] + γ F[j] ⊗ F[i] + γ B_ij I + δij (γ Cᵀ + α I)
+    # (rows X[i] of the matrices); blocks j < i are the transposes
+    Z0 = S[0, 0] * F + S[0, 1] * g + S[0, 2] * D
+    Z1 = S[1, 0] * F + S[1, 1] * g + S[1, 2] * D
+    Z2 = S[2, 0] * F + S[2, 1] * g + S[2, 2] * D
+    eye = wp.identity(n=3, dtype=f64)
+    diagonal = gamma * wp.transpose(C) + alpha * eye
     A = mat99d()
-    for r in range(9):
-        i = r // 3
-        k = r - 3 * i
-        u = S * wp.vec3d(F[i, k], g[i, k], D[i, k])
-        for c in range(r, 9):
-            j = c // 3
-            l = c - 3 * j
-            v = wp.dot(u, wp.vec3d(F[j, l], g[j, l], D[j, l]))
-            v += beta * g[i, l] * g[j, k] + gamma * F[i, l] * F[j, k]
+    for i in range(3):
+        for j in range(i, 3):
+            M = (
+                wp.outer(Z0[i], F[j])
+                + wp.outer(Z1[i], g[j])
+                + wp.outer(Z2[i], D[j])
+                + beta * wp.outer(g[j], g[i])
+                + gamma * wp.outer(F[j], F[i])
+                + (gamma * B[i, j]) * eye
+            )
             if i == j:
-                v += gamma * C[l, k]
-            if k == l:
-                v += gamma * B[i, j]
-                if i == j:
-                    v += alpha
-            A[r, c] = v
-            A[c, r] = v
+                M = M + diagonal
+            for k in range(3):  # the block and its mirror image (A is symmetric)
+                for l in range(3):
+                    A[3 * i + k, 3 * j + l] = M[k, l]
+                    A[3 * j + l, 3 * i + k] = M[k, l]
     return A
 
 
@@ -274,42 +299,26 @@ def fibre_tangent(
     sgg = ff[1] * dl[1] * dl[1] + f * lb / f64(9.0)
     beta = f * lb * third
     proj = f * j13 / lam
-    for r in range(9):
-        i = r // 3
-        k = r - 3 * i
-        nr = a[i] * a0[k]
-        gr = g[i, k]
-        ur = snn * nr + sng * gr
-        vr = sng * nr + sgg * gr
-        for c in range(r, 9):
-            j = c // 3
-            l = c - 3 * j
-            v = ur * a[j] * a0[l] + vr * g[j, l] + beta * g[i, l] * g[j, k]
+    # block (i, j), as in mr_tangent: (snn a_i a_j + proj (δij - a_i a_j)) a0 ⊗ a0
+    # + sng (a_j g[i] ⊗ a0 + a_i a0 ⊗ g[j]) + sgg g[i] ⊗ g[j] + β g[j] ⊗ g[i]
+    aa = wp.outer(a0, a0)
+    for i in range(3):
+        for j in range(i, 3):
             pij = -a[i] * a[j]
             if i == j:
                 pij += f64(1.0)
-            v += proj * pij * a0[k] * a0[l]
-            A[r, c] = v
-            A[c, r] = v
+            M = (
+                (snn * a[i] * a[j] + proj * pij) * aa
+                + (sng * a[j]) * wp.outer(g[i], a0)
+                + (sng * a[i]) * wp.outer(a0, g[j])
+                + sgg * wp.outer(g[i], g[j])
+                + beta * wp.outer(g[j], g[i])
+            )
+            for k in range(3):  # the block and its mirror image (A is symmetric)
+                for l in range(3):
+                    A[3 * i + k, 3 * j + l] = M[k, l]
+                    A[3 * j + l, 3 * i + k] = M[k, l]
     return A
-
-
-@wp.func
-def block33(A: mat99d, i: int, j: int):
-    """The 3x3 block [3i+k, 3j+l] (k, l < 3) of a 9x9 tangent."""
-    r = 3 * i
-    c = 3 * j
-    return wp.mat33d(
-        A[r, c],
-        A[r, c + 1],
-        A[r, c + 2],
-        A[r + 1, c],
-        A[r + 1, c + 1],
-        A[r + 1, c + 2],
-        A[r + 2, c],
-        A[r + 2, c + 1],
-        A[r + 2, c + 2],
-    )
 
 
 @wp.struct
