@@ -61,8 +61,8 @@ def _cpu_times() -> list[int] | None:
 
 
 class Watch:
-    """Records the host's steal of CPU time between enter and exit, and probes the speed
-    once at exit (outside the timed work)."""
+    """Records the host's steal of CPU time between enter and exit; :meth:`record` then
+    probes the speed (after the timed work, so the probe does not slow it)."""
 
     def __enter__(self) -> Watch:
         self._start = _cpu_times()
