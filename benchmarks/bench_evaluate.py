@@ -3,7 +3,8 @@
 on the post-op variants, plus the report files (goal <= 3 minutes on 2 cores).
 
 Prints JSON: the median and every run's total seconds, the seconds per stage of each run, and
-the travelled distances of the last run (mm)."""
+the travelled distances of the last run (mm). ``$GLOSSPLAN_PARALLEL_SOLVES=1`` runs the
+solves one at a time (``parallel_solves`` in the output: how many ran at once)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def main() -> None:
     parser.add_argument("--case", default=str(CASE))
     args = parser.parse_args()
     from app.evaluate import evaluate_case, load_case, write_outputs
+    from sim.tasks import solve_workers
 
     case = load_case(args.case)
     runs = []
@@ -53,6 +55,7 @@ def main() -> None:
                 "stages_seconds": [r["stages"] for _, r in runs],
                 "travelled_distance_mm": last["maneuvers"],
                 "goal_seconds": 180.0 if args.element_volume == 16.0 else None,
+                "parallel_solves": solve_workers(),
                 "machine_state": watch.record(),
             },
             indent=2,

@@ -272,20 +272,24 @@ def activation_patterns(
     progress: Progress = _no_progress,
     inverse_options=None,
     rest: tuple[np.ndarray, np.ndarray] | None = None,
+    workers: int | None = None,
 ) -> tuple[ActivationPattern, ...]:
     """Each maneuver's excitations by inverse simulation on ``preop`` (every bundle
-    controlled). ``progress(fraction, message)`` is called before each solve. ``rest``: the
-    pre-op (rest tip, rest positions) if known (:func:`rest_tip`)."""
-    from sim.inverse import ForwardSolveError
-    from sim.inverse.tongue import tongue_inverse
+    controlled). ``progress(fraction, message)`` is called as each solve finishes. ``rest``:
+    the pre-op (rest tip, rest positions) if known (:func:`rest_tip`). A maneuver that mirrors
+    an earlier one about y = 0 starts from that one's mirrored excitations, so it waits for
+    it; the others run side by side (``workers``: :func:`sim.tasks.run_tasks`)."""
+    from sim.tasks import Task, run_tasks
 
     check_maneuvers(maneuvers)
     tip0, x0 = rest if rest is not None else rest_tip(preop)
-    out = []
-    for i, m in enumerate(maneuvers):
-        progress(i / len(maneuvers), f"inverse simulation: {m.name}")
+
+    def solve(m: Maneuver, mirrored: ActivationPattern | None) -> ActivationPattern:
+        from sim.inverse import ForwardSolveError
+        from sim.inverse.tongue import tongue_inverse
+
         target = tip0 + m.displacement
-        initial = _mirrored_start(m, maneuvers[:i], out, preop.bundle_names)
+        initial = None if mirrored is None else _mirrored(mirrored.excitations, preop.bundle_names)
         try:
             res = tongue_inverse(
                 preop, target[None], start=x0, initial=initial, options=inverse_options
@@ -295,44 +299,60 @@ def activation_patterns(
                 raise
             # the mirrored start has no equilibrium of its own: start from rest instead
             res = tongue_inverse(preop, target[None], start=x0, options=inverse_options)
-        out.append(
-            ActivationPattern(
-                maneuver=m.name,
-                excitations=dict(res.excitations),
-                rest_tip=tip0,
-                target=target,
-                tip=res.positions[0].copy(),
-                residual=float(res.residual),
-                status=res.status,
-                iterations=int(res.iterations),
-                seconds=float(res.seconds),
-                positions=None if res.state is None else np.asarray(res.state.x),
+        return ActivationPattern(
+            maneuver=m.name,
+            excitations=dict(res.excitations),
+            rest_tip=tip0,
+            target=target,
+            tip=res.positions[0].copy(),
+            residual=float(res.residual),
+            status=res.status,
+            iterations=int(res.iterations),
+            seconds=float(res.seconds),
+            positions=None if res.state is None else np.asarray(res.state.x),
+        )
+
+    tasks = []
+    for i, m in enumerate(maneuvers):
+        j = _mirror_index(m, maneuvers[:i])
+        tasks.append(
+            Task(
+                i,
+                lambda needs, m=m, j=j: solve(m, None if j is None else needs[j]),
+                after=() if j is None else (j,),
             )
         )
-    progress(1.0, "inverse simulation done")
-    return tuple(out)
+    finished = []
+
+    def done(task: Task, pattern: ActivationPattern) -> None:
+        finished.append(pattern.maneuver)
+        progress(len(finished) / len(maneuvers), f"inverse simulation: {pattern.maneuver} done")
+
+    progress(0.0, f"inverse simulation of {len(maneuvers)} maneuvers")
+    results = run_tasks(tasks, done, workers)
+    return tuple(results[i] for i in range(len(maneuvers)))
 
 
-def _mirrored_start(
-    maneuver: Maneuver,
-    solved: Sequence[Maneuver],
-    patterns: Sequence[ActivationPattern],
-    bundles: Sequence[str],
-) -> dict[str, float] | None:
-    """Starting excitations for an inverse solve: the mirror image (left and right bundles
-    swapped) of an already solved maneuver whose displacement is this one's mirrored about
-    the mid-sagittal plane y = 0 (the tongue is symmetric), else None (start from zero)."""
+def _mirror_index(maneuver: Maneuver, solved: Sequence[Maneuver]) -> int | None:
+    """The index in ``solved`` of a maneuver whose displacement is this one's mirrored about
+    the mid-sagittal plane y = 0 (the tongue is symmetric), else None."""
     mirror = maneuver.displacement * np.array([1.0, -1.0, 1.0])
-    for m, p in zip(solved, patterns, strict=True):
+    for i, m in enumerate(solved):
         if np.allclose(m.displacement, mirror, rtol=0, atol=1e-9):
-            swap = {"_L": "_R", "_R": "_L"}
-            out = {}
-            for name, value in p.excitations.items():
-                twin = name[:-2] + swap[name[-2:]] if name[-2:] in swap else name
-                if twin in bundles:
-                    out[twin] = value
-            return out
+            return i
     return None
+
+
+def _mirrored(excitations: Mapping[str, float], bundles: Sequence[str]) -> dict[str, float]:
+    """Starting excitations for an inverse solve: ``excitations`` with left and right
+    bundles swapped (those whose twin is among ``bundles``)."""
+    swap = {"_L": "_R", "_R": "_L"}
+    out = {}
+    for name, value in excitations.items():
+        twin = name[:-2] + swap[name[-2:]] if name[-2:] in swap else name
+        if twin in bundles:
+            out[twin] = value
+    return out
 
 
 def tip_travel(
@@ -398,10 +418,13 @@ def run_maneuvers(
     variants: Sequence[FibrosisVariant],
     progress: Progress = _no_progress,
     inverse_options=None,
+    workers: int | None = None,
 ) -> ManeuverResult:
     """The whole maneuver evaluation: activation patterns on ``preop``, then forward
     simulations on ``preop`` and on ``postop`` with each fibrosis variant (``postop`` None:
-    the pre-op model only). ``progress(fraction, message)`` in [0, 1]."""
+    the pre-op model only). ``progress(fraction, message)`` in [0, 1]. Solves that don't
+    need each other's results run side by side (``workers``: :func:`sim.tasks.run_tasks`;
+    the results are the same whatever order they finish in)."""
     import time
 
     variants = tuple(variants) if postop is not None else ()
@@ -417,48 +440,15 @@ def run_maneuvers(
     t0 = time.perf_counter()
     progress(0.0, "pre-op model at rest")
     preop_rest = rest_tip(preop)
-    preop_rest_x = preop_rest[1]
     patterns = activation_patterns(
-        preop, maneuvers, part(0, 3 * n_inv), inverse_options=inverse_options, rest=preop_rest
+        preop, maneuvers, part(0, 3 * n_inv), inverse_options, preop_rest, workers
     )
     t1 = time.perf_counter()
     travel = [TipTravel.of(p, PREOP, p.rest_tip, p.tip, p.iterations) for p in patterns]
-    done = 3 * n_inv
-    # warm starts: the variant without fibrosis from its own rest state plus the pre-op
-    # solutions' displacements from the pre-op rest state, carried over to the post-op mesh
-    # (the rest states differ: the post-op tongue sags differently); each fibrosis variant
-    # from the same extent's next softer variant
-    solved: dict[FibrosisVariant, tuple] = {}
-    for v in sorted(variants, key=lambda v: (v.extent > 0, v.extent, v.factor)):
-        model = with_fibrosis(postop, v)
-        scale = model.fibrosis_scale() if model.fibrosis_count else None
-        parent = _softer(v, solved)
-        progress(done / total, f"forward simulation: {v.name} at rest")
-        if parent is None:
-            guess = transferred_positions(preop, preop_rest_x, model.tongue)
-            guesses = [
-                None
-                if p.positions is None
-                else transferred_positions(preop, p.positions, model.tongue)
-                for p in patterns
-            ]
-        else:
-            guess, guesses = solved[parent][0][1], solved[parent][1]
-        x_rest = _solve_from(
-            model.tongue, np.zeros(len(model.tongue.bundle_names)), scale, guess, None
-        ).x
-        rest = (model.tongue.tip_position(x_rest), x_rest)
-        if parent is None:  # the pre-op maneuver's motion from its rest state, from this rest
-            guesses = [None if g is None else x_rest + (g - guess) for g in guesses]
-        done += 1
-        solutions = []
-        for p, g in zip(patterns, guesses, strict=True):
-            progress(done / total, f"forward simulation: {v.name}, {p.maneuver}")
-            t, x = tip_travel(model.tongue, p, v.name, scale, rest, start=g)
-            travel.append(t)
-            solutions.append(x)
-            done += 1
-        solved[v] = (rest, solutions)
+    if variants:
+        travel += _forward_travel(
+            preop, preop_rest[1], postop, patterns, variants, part(3 * n_inv, total), workers
+        )
     order = {name: i for i, name in enumerate(names)}
     travel.sort(key=lambda t: order[t.variant])
     progress(1.0, "maneuvers done")
@@ -470,7 +460,72 @@ def run_maneuvers(
     )
 
 
-def _softer(v: FibrosisVariant, solved: Mapping) -> FibrosisVariant | None:
+def _forward_travel(
+    preop: TongueModel,
+    preop_rest_x: np.ndarray,
+    postop: PostopModel,
+    patterns: Sequence[ActivationPattern],
+    variants: Sequence[FibrosisVariant],
+    progress: Progress,
+    workers: int | None,
+) -> list[TipTravel]:
+    """Every pattern's :class:`TipTravel` on every post-op variant, variant by variant.
+
+    Warm starts: a variant with no softer one (the one without fibrosis) starts its rest
+    solve from the pre-op rest state carried over to the post-op mesh, and each maneuver from
+    its own rest state plus the pre-op solution's displacement from the pre-op rest state,
+    carried over likewise (the rest states differ: the post-op tongue sags differently); every
+    other variant starts each solve from the same solve on the same extent's next softer
+    variant (:func:`_softer`). A solve waits only for the solves it starts from."""
+    from sim.tasks import Task, run_tasks
+
+    tongue = postop.tongue
+    _ = tongue.discretization  # built once here, not by two solves at once
+    ordered = sorted(variants, key=lambda v: (v.extent > 0, v.extent, v.factor))
+    carried = transferred_positions(preop, preop_rest_x, tongue)
+    carried_moves = [
+        None if p.positions is None else transferred_positions(preop, p.positions, tongue)
+        for p in patterns
+    ]
+    zero = np.zeros(len(tongue.bundle_names))
+    tasks = []
+    for k, v in enumerate(ordered):
+        model = with_fibrosis(postop, v)
+        scale = model.fibrosis_scale() if model.fibrosis_count else None
+        parent = _softer(v, ordered[:k])
+
+        def at_rest(needs, scale=scale, parent=parent):
+            guess = carried if parent is None else needs[("rest", parent)][1]
+            x = _solve_from(tongue, zero, scale, guess, None).x
+            return tongue.tip_position(x), x
+
+        tasks.append(Task(("rest", v), at_rest, () if parent is None else (("rest", parent),)))
+        for i, p in enumerate(patterns):
+
+            def move(needs, v=v, i=i, p=p, scale=scale, parent=parent):
+                rest = needs[("rest", v)]
+                if parent is not None:
+                    guess = needs[("move", parent, i)][1]
+                elif carried_moves[i] is not None:
+                    guess = rest[1] + (carried_moves[i] - carried)
+                else:
+                    guess = None
+                return tip_travel(tongue, p, v.name, scale, rest, start=guess)
+
+            after = (("rest", v),) + (() if parent is None else (("move", parent, i),))
+            tasks.append(Task(("move", v, i), move, after))
+    finished = []
+
+    def done(task: Task, result) -> None:
+        finished.append(task.key)
+        what = "at rest" if task.key[0] == "rest" else result[0].maneuver
+        progress(len(finished) / len(tasks), f"forward simulation: {task.key[1].name}, {what} done")
+
+    results = run_tasks(tasks, done, workers)
+    return [results[("move", v, i)][0] for v in ordered for i in range(len(patterns))]
+
+
+def _softer(v: FibrosisVariant, solved: Sequence[FibrosisVariant]) -> FibrosisVariant | None:
     """The solved variant to warm-start ``v`` from: the same extent's stiffest one softer than
     ``v``, else the variant without fibrosis; None for that variant itself."""
     if v.name == POSTOP:

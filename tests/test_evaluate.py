@@ -227,6 +227,45 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
     np.testing.assert_allclose(model.tip_position(again.x), model.tip_position(x), atol=1e-7)
 
 
+def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
+    """run_maneuvers with its solves side by side (two workers, one thread each) gives the
+    one-at-a-time results, and reports every solve once with rising progress. Left and right
+    mirror each other (right starts from left's mirrored excitations, so it waits for it);
+    the 14 mm variants form a chain of warm starts."""
+    from sim.maneuvers import run_maneuvers
+
+    model, _ = coarse_models
+    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
+    postop = _postop_of(model, scar)
+    maneuvers = [Maneuver("left", (0.0, -4e-3, 0.0)), Maneuver("right", (0.0, 4e-3, 0.0))]
+    variants = [FibrosisVariant(0.0, 1.0)] + [FibrosisVariant(14e-3, f) for f in (6.0, 24.0)]
+    runs = {}
+    for workers in (1, 2):
+        reports = []
+
+        def progress(f, m="", frame=None, reports=reports):
+            reports.append((f, m))
+
+        res = run_maneuvers(model, postop, maneuvers, variants, progress, workers=workers)
+        fractions = [f for f, _ in reports]
+        assert fractions == sorted(fractions) and fractions[-1] == 1.0, reports
+        inverse = sorted(m for _, m in reports if m.startswith("inverse simulation:"))
+        assert inverse == ["inverse simulation: left done", "inverse simulation: right done"]
+        forward = [m for _, m in reports if m.startswith("forward simulation:")]
+        assert len(set(forward)) == len(forward) == len(variants) * (1 + len(maneuvers)), forward
+        runs[workers] = res
+    one, two = runs[1].distances_mm(), runs[2].distances_mm()
+    assert list(one) == ["left", "right"] and list(one["left"]) == list(two["left"])
+    for m in one:
+        np.testing.assert_allclose(list(two[m].values()), list(one[m].values()), atol=1e-6)
+        assert all(d > 2.0 for d in one[m].values()), one
+    for p1, p2 in zip(runs[1].patterns, runs[2].patterns, strict=True):
+        assert p1.excitations.keys() == p2.excitations.keys()
+        np.testing.assert_allclose(
+            list(p2.excitations.values()), list(p1.excitations.values()), atol=1e-6
+        )
+
+
 def test_tip_travel_splits_into_reach_along_and_deviation_off_the_direction():
     from sim.maneuvers import ActivationPattern, TipTravel
 

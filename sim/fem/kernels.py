@@ -27,6 +27,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
+from sim.fem.threads import cores, share
+
 f64 = wp.float64
 _lock = threading.Lock()
 _ready: set[str] = set()
@@ -602,11 +604,10 @@ def kernel_threads() -> int:
     """CPU threads for the element kernels: ``$GLOSSPLAN_KERNEL_THREADS``, default the cores
     this process may run on. Warp runs a CPU launch on the calling thread (and releases the
     GIL), so the elements are split into this many contiguous ranges launched from as many
-    threads, each into its own output array; the outputs are summed."""
+    threads, each into its own output array; the outputs are summed. Capped by the calling
+    thread's budget (:func:`sim.fem.threads.limited`)."""
     value = os.environ.get("GLOSSPLAN_KERNEL_THREADS")
-    if value:
-        return max(1, int(value))
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    return share(max(1, int(value)) if value else cores())
 
 
 _pool: ThreadPoolExecutor | None = None

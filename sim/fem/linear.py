@@ -12,8 +12,9 @@ against the float64 matrix to a relative residual of 1e-10 (2-3 refinement steps
 on the sparsity pattern, so a :class:`SparseFactor` keeps it and re-runs only the numeric
 factorisation while the pattern stays the same (every Newton iteration and time step of one
 mesh). All phases of one handle (analysis, factorisation, solves) run on the same number
-of MKL threads, ``$GLOSSPLAN_SOLVER_THREADS`` (default: the cores this process may use),
-fixed when the handle analyses its pattern, with MKL's dynamic thread adjustment off.
+of MKL threads, ``$GLOSSPLAN_SOLVER_THREADS`` (default: the cores this process may use;
+capped by the calling thread's budget, :mod:`sim.fem.threads`, when solves run side by
+side), fixed when the handle analyses its pattern, with MKL's dynamic thread adjustment off.
 Pardiso plans its parallel factorisation in the analysis: analysed on one thread it
 factorises on one (until December 2026 the analysis and the solves ran on one thread, so
 every factorisation was sequential: 0.52 s on two cores at 16 mm^3, against 0.33 s now), and a
@@ -40,6 +41,8 @@ from functools import lru_cache
 import numpy as np
 import pypardiso
 import scipy.sparse as sp
+
+from sim.fem.threads import cores, share
 
 SPD = 2
 SYMMETRIC_INDEFINITE = -2
@@ -106,11 +109,10 @@ def _mkl_threads(count: int):
 
 def solver_threads() -> int:
     """MKL threads of a Pardiso handle: ``$GLOSSPLAN_SOLVER_THREADS`` (0 or unset: the cores
-    this process may run on)."""
+    this process may run on), capped by the calling thread's budget
+    (:func:`sim.fem.threads.limited`)."""
     count = int(os.environ.get("GLOSSPLAN_SOLVER_THREADS", "0") or 0)
-    if count > 0:
-        return count
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return share(count if count > 0 else cores())
 
 
 def _new_solver(mtype: int) -> pypardiso.PyPardisoSolver:
@@ -159,10 +161,13 @@ def same_pattern(pattern: tuple[np.ndarray, np.ndarray] | None, A: sp.csr_matrix
     )
 
 
-def _pattern_key(mtype: int, single: bool, A: sp.csr_matrix) -> tuple:
+def _pattern_key(mtype: int, single: bool, A: sp.csr_matrix, threads: int) -> tuple:
+    """What a parked analysis must match: matrix type, precision, pattern and the thread
+    count it was planned for (a handle taken on more threads than the caller's budget would
+    oversubscribe the cores, and round differently)."""
     digest = hashlib.blake2b(A.indptr.tobytes(), digest_size=16)
     digest.update(A.indices.tobytes())
-    return (mtype, single, A.shape[0], A.nnz, digest.digest())
+    return (mtype, single, A.shape[0], A.nnz, digest.digest(), threads)
 
 
 class _AnalysisPool:
@@ -249,7 +254,7 @@ class _Handle:
         analysed = False
         if not same:
             self.release()
-            self.key = _pattern_key(self.mtype, self.single, A)
+            self.key = _pattern_key(self.mtype, self.single, A, solver_threads())
             parked = _analyses.take(self.key)
             if parked is not None:
                 self.solver, self.threads = parked
