@@ -5,8 +5,9 @@ threads ran only 1.4 times as fast as on one (the triangular solves are bound by
 the kernels' and Pardiso's threads wait on each other). Two solves at once, one thread each,
 did four GGP and MH solves at 16 mm^3 in 8.1-10.3 s instead of 11.4-14.0 s. So a batch of
 solves that do not need each other's results (the maneuvers of one variant, the two fibrosis
-extents' chains, the inverse solves of different maneuvers) runs as :class:`Task` values
-through :func:`run_tasks`.
+extents' chains, the inverse solves of different maneuvers; the muscle groups of the
+element-size and reference-comparison studies) runs as :class:`Task` values through
+:func:`run_tasks`.
 
 Each task runs in its own thread with an equal share of the cores
 (:func:`sim.fem.threads.limited`), so its Pardiso factorisations and kernel launches are
@@ -18,6 +19,7 @@ see :mod:`sim.fem.assembly`).
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -109,3 +111,17 @@ def run_tasks(
                 if done is not None:  # it propagates
                     done(t, results[t.key])
     return results
+
+
+def serialized(callback: Callable | None) -> Callable | None:
+    """``callback`` (e.g. a progress printer) made safe to call from tasks in several threads:
+    the calls run one at a time. None stays None."""
+    if callback is None:
+        return None
+    lock = threading.Lock()
+
+    def call(*args, **kwargs):
+        with lock:
+            return callback(*args, **kwargs)
+
+    return call

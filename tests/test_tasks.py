@@ -14,7 +14,7 @@ import scipy.sparse as sp
 from sim.fem import linear, threads
 from sim.fem.kernels import kernel_threads
 from sim.fem.linear import SparseFactor, solver_threads
-from sim.tasks import Task, run_tasks, solve_workers
+from sim.tasks import Task, run_tasks, serialized, solve_workers
 
 
 def _diamond(log):
@@ -183,3 +183,22 @@ def test_parked_analyses_are_kept_apart_by_thread_count(monkeypatch):
     assert one.analyses == 1
     np.testing.assert_allclose(x1, x2, rtol=0, atol=1e-9 * np.linalg.norm(x2))
     np.testing.assert_allclose(A @ x1, b, rtol=0, atol=1e-9 * np.linalg.norm(b))
+
+
+def test_a_serialized_callback_runs_one_call_at_a_time():
+    inside, seen = [], []
+
+    def report(message):
+        inside.append(message)
+        seen.append(len(inside))  # how many calls were inside at once
+        threading.Event().wait(0.005)
+        inside.remove(message)
+
+    call = serialized(report)
+    workers = [threading.Thread(target=call, args=(i,)) for i in range(8)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert seen == [1] * 8
+    assert serialized(None) is None

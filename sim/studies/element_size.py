@@ -93,11 +93,15 @@ def element_size_study(
     ladder: Sequence[float] = ACTIVATION_LADDER,
     gravity: bool = True,
     progress=None,
+    workers: int | None = None,
 ) -> ElementSizeStudy:
-    """Run the study (module docstring). ``progress(message)`` is called per solve if given.
-    A level counts as unstable when Newton's load continuation needs steps under 1/32."""
+    """Run the study (module docstring). ``progress(message)`` is called per solve if given
+    (from the thread that runs it). A level counts as unstable when Newton's load
+    continuation needs steps under 1/32. The groups run side by side (``workers``:
+    :func:`sim.tasks.run_tasks`); the rows come in the order of ``groups``."""
     from sim.fem.static import NewtonOptions
     from sim.muscles.model import MuscleSolveError, simulate_static, voxel_model
+    from sim.tasks import Task, run_tasks, serialized
 
     options = NewtonOptions(min_load_step=1.0 / 32.0, shift_first=True)  # muscles on
 
@@ -106,16 +110,18 @@ def element_size_study(
     for ev, m in models.items():
         rest[ev] = m.tip_position(m.mesh.nodes)
         passive[ev] = simulate_static(m, {}, gravity=gravity)
-    rows, failed = [], []
-    for g in groups:
-        done = None
+    report = serialized(progress)
+
+    def highest_stable(g: str):
+        """(level, {element volume: result}) at the highest level that converges at every
+        size, or None."""
         for level in ladder:
             try:
                 results = {}
                 # coarsest (cheapest) mesh first: an unstable level shows there soonest
                 for ev in sorted(models, reverse=True):
-                    if progress:
-                        progress(f"{g} at {level:.0%}, {ev:g} mm^3")
+                    if report:
+                        report(f"{g} at {level:.0%}, {ev:g} mm^3")
                     results[ev] = simulate_static(
                         models[ev],
                         {g: level},
@@ -125,12 +131,17 @@ def element_size_study(
                     )
             except MuscleSolveError:
                 continue
-            done = (level, results)
-            break
-        if done is None:
+            return level, results
+        return None
+
+    tasks = [Task(g, lambda needs, g=g: highest_stable(g)) for g in groups]
+    found = run_tasks(tasks, None, workers)
+    rows, failed = [], []
+    for g in groups:
+        if found[g] is None:
             failed.append(g)
             continue
-        level, results = done
+        level, results = found[g]
         for ev in element_volumes_mm3:
             res = results[ev]
             rows.append(

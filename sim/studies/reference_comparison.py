@@ -310,10 +310,14 @@ def reference_comparison(
     gravity: bool = True,
     options: InverseOptions | None = None,
     progress=None,
+    workers: int | None = None,
 ) -> ReferenceComparison:
     """Run the comparison for ``groups`` on the voxel model of ``element_volume`` (m^3).
-    ``progress(message)`` is called before each group if given."""
+    ``progress(message)`` is called before each group if given (from the thread that runs
+    it). The groups run side by side (``workers``: :func:`sim.tasks.run_tasks`); the results
+    come in the order of ``groups``."""
     from sim.muscles.model import reference_model, simulate_static, voxel_model
+    from sim.tasks import Task, run_tasks, serialized
 
     options = options or InverseOptions()
     unknown = [g for g in groups if g not in GROUPS]
@@ -323,24 +327,28 @@ def reference_comparison(
     voxel = voxel_model(element_volume)
     reference_start = simulate_static(reference, {}, gravity=gravity).x
     voxel_start = simulate_static(voxel, {}, gravity=gravity).x
-    results, failed = [], {}
-    for g in groups:
-        if progress:
-            progress(g)
+    report = serialized(progress)
+
+    def compare(g: str):
+        """(the group's comparison, None) or (None, why it failed)."""
+        if report:
+            report(g)
         try:
-            results.append(
-                compare_group(
-                    g,
-                    reference,
-                    voxel,
-                    reference_start=reference_start,
-                    voxel_start=voxel_start,
-                    gravity=gravity,
-                    options=options,
-                )
-            )
+            return compare_group(
+                g,
+                reference,
+                voxel,
+                reference_start=reference_start,
+                voxel_start=voxel_start,
+                gravity=gravity,
+                options=options,
+            ), None
         except ForwardSolveError as exc:
-            failed[g] = str(exc)
+            return None, str(exc)
+
+    found = run_tasks([Task(g, lambda needs, g=g: compare(g)) for g in groups], None, workers)
+    results = [found[g][0] for g in groups if found[g][0] is not None]
+    failed = {g: found[g][1] for g in groups if found[g][0] is None}
     return ReferenceComparison(tuple(results), failed, element_volume, gravity, options.tolerance)
 
 
