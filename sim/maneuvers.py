@@ -13,6 +13,10 @@ The pipeline:
    equilibrium under the maneuver's excitations and its own rest tip (gravity only, same
    fibrosis), m. :func:`asymmetry` compares the left and right maneuvers.
 
+:func:`run_maneuvers` does all of it, with the solves that don't need each other's results
+side by side (:mod:`sim.tasks`): the inverse solves (a mirrored maneuver waits for its twin),
+then the forward solves (each waits only for the solve it is warm-started from).
+
 Variants are named ``preop``, ``postop`` (no fibrosis) and ``<extent mm>mm_x<factor>``,
 e.g. ``7mm_x6`` (:attr:`FibrosisVariant.name`).
 """
