@@ -473,7 +473,8 @@ def _forward_travel(
     progress: Progress,
     workers: int | None,
 ) -> list[TipTravel]:
-    """Every pattern's :class:`TipTravel` on every post-op variant, variant by variant.
+    """Every pattern's :class:`TipTravel` on every post-op variant, listed variant by variant
+    (no fibrosis first, then by extent and factor) and pattern by pattern.
 
     Warm starts: a variant with no softer one (the one without fibrosis) starts its rest
     solve from the pre-op rest state carried over to the post-op mesh, and each maneuver from
