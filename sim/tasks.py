@@ -63,9 +63,11 @@ def run_tasks(
 
     ``tasks`` must list each task after the ones it needs (ValueError otherwise, before
     anything runs). Up to ``workers`` (default :func:`solve_workers`) run at once, each in a
-    thread limited to ``cores() // workers`` threads (at least one); tasks start in the
-    order given as workers free up. With one worker they run in that order in the calling
-    thread, on all its threads. ``done(task, result)`` is called in the calling thread as
+    thread limited to ``cores() // workers`` threads (at least one). As workers free up, the
+    ready task with the longest chain of tasks waiting on it starts first (list scheduling
+    by critical path: a task others wait for must not be left to the end), ties in the order
+    given. With one worker they run in the order given in the calling thread, on all its
+    threads. ``done(task, result)`` is called in the calling thread as
     each task finishes (for progress). If ``done`` or a task raises, no further task starts,
     the running ones finish, and the exception propagates."""
     keys: set[Hashable] = set()
@@ -95,7 +97,11 @@ def run_tasks(
             return t.run(needs)
 
     order = {t.key: i for i, t in enumerate(tasks)}
-    waiting = list(tasks)
+    chain = dict.fromkeys(order, 0)  # the longest chain of tasks that wait on each task
+    for t in reversed(tasks):  # (every task that waits on t comes after it)
+        for k in t.after:
+            chain[k] = max(chain[k], chain[t.key] + 1)
+    waiting = sorted(tasks, key=lambda t: (-chain[t.key], order[t.key]))
     running: dict[Future, Task] = {}
     with ThreadPoolExecutor(max_workers=count, thread_name_prefix="glossplan-solve") as pool:
         while waiting or running:

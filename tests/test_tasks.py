@@ -202,3 +202,31 @@ def test_a_serialized_callback_runs_one_call_at_a_time():
         w.join()
     assert seen == [1] * 8
     assert serialized(None) is None
+
+
+def test_a_task_that_others_wait_for_starts_first():
+    # A, B, C are independent; D heads a chain D -> E -> F listed after them. Started in
+    # list order, two workers would leave the chain to the end; by critical path D starts
+    # in the first pair.
+    started, lock = [], threading.Lock()
+
+    def note(key):
+        def run(needs):
+            with lock:
+                started.append(key)
+            return key
+
+        return run
+
+    tasks = [Task(k, note(k)) for k in "ABC"] + [
+        Task("D", note("D")),
+        Task("E", note("E"), after=("D",)),
+        Task("F", note("F"), after=("E",)),
+    ]
+    out = run_tasks(tasks, workers=2)
+    assert out == {k: k for k in "ABCDEF"}
+    assert set(started[:2]) == {"A", "D"}, started
+    assert started.index("E") > started.index("D") and started.index("F") > started.index("E")
+    started.clear()
+    run_tasks(tasks, workers=1)  # one worker: the order given
+    assert started == list("ABCDEF")
