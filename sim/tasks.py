@@ -67,9 +67,9 @@ def run_tasks(
     ready task with the longest chain of tasks waiting on it starts first (list scheduling
     by critical path: a task others wait for must not be left to the end), ties in the order
     given. With one worker they run in the order given in the calling thread, on all its
-    threads. ``done(task, result)`` is called in the calling thread as
-    each task finishes (for progress). If ``done`` or a task raises, no further task starts,
-    the running ones finish, and the exception propagates."""
+    threads. ``done(task, result)`` is called in the calling thread as each task finishes
+    (for progress). If ``done`` or a task raises, no further task starts, the running ones
+    finish, and the exception propagates."""
     keys: set[Hashable] = set()
     for t in tasks:
         if t.key in keys:
