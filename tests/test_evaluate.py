@@ -266,6 +266,31 @@ def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
         )
 
 
+def test_a_cancel_during_the_forward_solves_stops_them(coarse_models):
+    """The session cancels a job by raising from its progress callback: raised at the first
+    finished forward solve (the post-op rest state, which every other forward solve waits
+    for), no further solve starts, and the exception reaches the caller."""
+    from sim.maneuvers import run_maneuvers
+
+    model, _ = coarse_models
+    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
+    maneuvers = [Maneuver("up", (0.0, 0.0, 4e-3)), Maneuver("down", (0.0, 0.0, -4e-3))]
+    variants = [FibrosisVariant(0.0, 1.0)] + [FibrosisVariant(14e-3, f) for f in (6.0, 24.0)]
+    forward = []
+
+    class Cancelled(Exception):
+        pass
+
+    def progress(f, m="", frame=None):
+        if m.startswith("forward simulation:"):
+            forward.append(m)
+            raise Cancelled
+
+    with pytest.raises(Cancelled):
+        run_maneuvers(model, _postop_of(model, scar), maneuvers, variants, progress, workers=2)
+    assert forward == ["forward simulation: postop, at rest done"]
+
+
 def test_tip_travel_splits_into_reach_along_and_deviation_off_the_direction():
     from sim.maneuvers import ActivationPattern, TipTravel
 
