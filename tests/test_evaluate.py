@@ -189,7 +189,11 @@ def test_translation_carries_over_between_meshes_exactly(coarse_models):
     np.testing.assert_allclose(transferred_positions(a, x_a, a)[own], x_a[own], atol=1e-12)
 
 
-def _postop_of(model, scar_points):
+SCAR_POINTS = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
+"""Points of a made-up wound on the right lateral border (m), to measure fibrosis from."""
+
+
+def _postop_of(model, scar_points=SCAR_POINTS):
     from sim.postop import PostopModel, scar_distances
 
     d = scar_distances(model.mesh.centroids(), scar_points)
@@ -200,8 +204,7 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
     from sim.maneuvers import ActivationPattern, rest_tip
 
     model, _ = coarse_models
-    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
-    postop = _postop_of(model, scar)
+    postop = _postop_of(model)
     counts = [
         with_fibrosis(postop, FibrosisVariant(e, 6.0)).fibrosis_count
         for e in (0, 7e-3, 14e-3, 21e-3)
@@ -235,8 +238,7 @@ def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
     from sim.maneuvers import run_maneuvers
 
     model, _ = coarse_models
-    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
-    postop = _postop_of(model, scar)
+    postop = _postop_of(model)
     maneuvers = [Maneuver("left", (0.0, -4e-3, 0.0)), Maneuver("right", (0.0, 4e-3, 0.0))]
     variants = [FibrosisVariant(0.0, 1.0)] + [FibrosisVariant(14e-3, f) for f in (6.0, 24.0)]
     runs = {}
@@ -249,7 +251,7 @@ def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
         res = run_maneuvers(model, postop, maneuvers, variants, progress, workers=workers)
         fractions = [f for f, _ in reports]
         assert fractions == sorted(fractions) and fractions[-1] == 1.0, reports
-        inverse = sorted(m for _, m in reports if m.startswith("inverse simulation:"))
+        inverse = [m for _, m in reports if m.startswith("inverse simulation:")]
         assert inverse == ["inverse simulation: left done", "inverse simulation: right done"]
         forward = [m for _, m in reports if m.startswith("forward simulation:")]
         assert len(set(forward)) == len(forward) == len(variants) * (1 + len(maneuvers)), forward
@@ -273,7 +275,6 @@ def test_a_cancel_during_the_forward_solves_stops_them(coarse_models):
     from sim.maneuvers import run_maneuvers
 
     model, _ = coarse_models
-    scar = np.array([[79.1, 16.1, 100.5], [85.0, 17.0, 102.0], [73.0, 14.0, 99.0]]) * 1e-3
     maneuvers = [Maneuver("up", (0.0, 0.0, 4e-3)), Maneuver("down", (0.0, 0.0, -4e-3))]
     variants = [FibrosisVariant(0.0, 1.0)] + [FibrosisVariant(14e-3, f) for f in (6.0, 24.0)]
     forward = []
@@ -287,7 +288,7 @@ def test_a_cancel_during_the_forward_solves_stops_them(coarse_models):
             raise Cancelled
 
     with pytest.raises(Cancelled):
-        run_maneuvers(model, _postop_of(model, scar), maneuvers, variants, progress, workers=2)
+        run_maneuvers(model, _postop_of(model), maneuvers, variants, progress, workers=2)
     assert forward == ["forward simulation: postop, at rest done"]
 
 
