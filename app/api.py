@@ -6,11 +6,21 @@ table and from the step registry, so it describes exactly what is served. Sessio
 of another token answers 404, like one that does not exist.
 
 Errors are JSON ``{"error": {"code": ..., "message": ...}}`` with a 4xx status for anything the
-client can fix: 400 ``bad_json``/``bad_request``/``bad_host``, 401 ``unauthorized``, 404
-``not_found``/``unknown_route``/``unknown_step``, 405 ``method_not_allowed``, 409 ``busy``/
-``step_out_of_order``/``nothing_to_undo``/``job_finished``, 411 ``length_required``, 413
-``body_too_large``, 415 ``unsupported_media_type``, 421 ``bad_host``, 422 ``invalid_input``. A
-refused request changes nothing.
+client can fix: 400 ``bad_json``/``bad_request``/``bad_host``, 401 ``unauthorized``, 403
+``cross_origin``, 404 ``not_found``/``unknown_route``/``unknown_step``, 405
+``method_not_allowed`` (also HEAD, OPTIONS and TRACE, which no route serves), 409 ``busy``/
+``step_out_of_order``/``nothing_to_undo``/``job_finished``/``cancelled``/``plan_changed``, 411
+``length_required``, 413 ``body_too_large``, 415 ``unsupported_media_type``, 421 ``bad_host``,
+422 ``invalid_input``. The route and the step are checked before the body, the plan's order
+before the inputs. A refused request changes nothing; a step whose computation finds its
+inputs unworkable (a 422 after it ran) leaves the plan as it was and is recorded as a failed
+job, with the computation's own ``error_code``. Messages are cut at
+:data:`MAX_MESSAGE_CHARS`.
+
+Cross-site requests: a request with an ``Origin`` header (which browsers add to requests that
+a web page makes of another origin) is served only if that origin is this server itself, so
+no other site open in the surgeon's browser can create sessions or run steps here; scripts and
+the planner's own UI send no ``Origin``.
 
 No request string is ever used to build a file path: ids and names are matched against
 fixed patterns and looked up in the session and the step registry, and every response body is
@@ -44,11 +54,18 @@ from urllib.parse import urlsplit
 
 from app import __version__
 from app.session import ID_PATTERN, Session, SessionError, SessionManager
+from app.steps.export_meshes import MEDIA_TYPES
 
 log = logging.getLogger(__name__)
 
 MAX_BODY_BYTES = 1 << 20
 """Largest accepted request body (1 MiB): a case file is a few kB."""
+MAX_JSON_DEPTH = 32
+"""Deepest nesting of arrays and objects accepted in a request body (a case file nests 6
+deep): deeper input is refused before any schema sees it, since the schema validator's own
+messages recurse into the value."""
+MAX_MESSAGE_CHARS = 2000
+"""Longest error message sent: one that quotes a huge input is cut there."""
 DRAIN_LIMIT_BYTES = 16 << 20
 """A refused body up to this size is read and discarded to keep the connection usable; a
 larger one closes it."""
@@ -157,7 +174,7 @@ ROUTES: tuple[Route, ...] = (
         S + "/exports/{step}/{artifact}.{format}",
         "export",
         "a mesh file of a done step (coordinates in mm): STL, PLY, OBJ surfaces; VTU FE meshes",
-        media="application/octet-stream",
+        media="model/stl",  # and the other formats' types (MEDIA_TYPES)
     ),
     Route("GET", S + "/results.json", "results_json", "inputs and results of every done step"),
     Route(
@@ -378,11 +395,23 @@ class ApiHandler(BaseHTTPRequestHandler):
     def do_PATCH(self) -> None:
         self._dispatch("PATCH")
 
+    def do_HEAD(self) -> None:
+        self._dispatch("HEAD")
+
+    def do_OPTIONS(self) -> None:
+        self._dispatch("OPTIONS")
+
+    def do_TRACE(self) -> None:
+        self._dispatch("TRACE")
+
     def _dispatch(self, method: str) -> None:
         self._body_read = False
         try:
             path = self._target_path()
+            self._check_origin()
             route, params = self._match(method, path)
+            if route.handler == "run_step":  # an unknown step is 404 whatever its body
+                self._check_step(params["step"])
             session = self._session(params["session_id"]) if route.auth else None
             body = self._read_body(route.body is not None)
             getattr(self, "h_" + route.handler)(session=session, body=body, **params)
@@ -409,8 +438,11 @@ class ApiHandler(BaseHTTPRequestHandler):
                 )
             self._check_host(hosts[0].strip())
             return target.partition("?")[0].partition("#")[0]
-        parts = urlsplit(target)
-        if parts.scheme.lower() == "http" and parts.netloc:
+        try:
+            parts = urlsplit(target)
+        except ValueError:  # e.g. an unclosed IPv6 bracket
+            parts = None
+        if parts is not None and parts.scheme.lower() == "http" and parts.netloc:
             self._check_host(parts.netloc)
             return parts.path or "/"
         raise ApiError(
@@ -431,6 +463,29 @@ class ApiHandler(BaseHTTPRequestHandler):
                 "other host names are refused to block DNS rebinding",
             )
 
+    def _check_origin(self) -> None:
+        """Refuse a request that a web page of another origin sent (browsers add ``Origin``
+        to cross-origin requests; headless clients send none): no other site may create
+        sessions or run steps through a surgeon's browser. The API's own origin is allowed."""
+        origin = self.headers.get("Origin")
+        if origin is None:
+            return
+        try:
+            parts = urlsplit(origin.strip())
+        except ValueError:
+            parts = None
+        if (
+            parts is None
+            or parts.scheme.lower() != "http"
+            or not self.server.accepts_host(parts.netloc)
+        ):
+            raise ApiError(
+                403,
+                "cross_origin",
+                f"requests from web pages of other origins are refused (Origin "
+                f"{origin[:100]!r}); call the API from a script or the planner's own UI",
+            )
+
     def _match(self, method: str, path: str) -> tuple[Route, dict]:
         allowed = []
         for route in ROUTES:
@@ -444,10 +499,19 @@ class ApiHandler(BaseHTTPRequestHandler):
             raise ApiError(
                 405,
                 "method_not_allowed",
-                f"{method} is not allowed on {path}; use {', '.join(allowed)}",
+                f"{method} is not allowed on {path[:200]}; use {', '.join(allowed)}",
                 {"Allow": ", ".join(allowed)},
             )
-        raise ApiError(404, "unknown_route", f"no route {method} {path} (see /api/openapi.json)")
+        raise ApiError(
+            404, "unknown_route", f"no route {method} {path[:200]} (see /api/openapi.json)"
+        )
+
+    def _check_step(self, step: str) -> None:
+        names = [s.name for s in self.server.manager.steps]
+        if step not in names:
+            raise ApiError(
+                404, "unknown_step", f"no plan step '{step}'; the steps are: {', '.join(names)}"
+            )
 
     def _session(self, session_id: str) -> Session:
         header = self.headers.get("Authorization")
@@ -479,7 +543,11 @@ class ApiHandler(BaseHTTPRequestHandler):
                 "length_required",
                 "chunked request bodies are not accepted; send Content-Length",
             )
-        raw_length = self.headers.get("Content-Length", "0").strip() or "0"
+        lengths = self.headers.get_all("Content-Length") or []
+        if len(lengths) > 1:
+            self.close_connection = True
+            raise ApiError(400, "bad_request", "a request may have one Content-Length header")
+        raw_length = (lengths[0] if lengths else "0").strip() or "0"
         if not (raw_length.isascii() and raw_length.isdigit()):
             self.close_connection = True
             raise ApiError(400, "bad_request", f"invalid Content-Length {raw_length!r}")
@@ -508,7 +576,7 @@ class ApiHandler(BaseHTTPRequestHandler):
                 f"request bodies must be application/json, not {ctype!r}",
             )
         try:
-            return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+            value = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
         except UnicodeDecodeError:
             raise ApiError(400, "bad_json", "the request body is not UTF-8") from None
         except RecursionError:
@@ -519,6 +587,20 @@ class ApiHandler(BaseHTTPRequestHandler):
             raise ApiError(400, "bad_json", f"the request body is not valid JSON: {exc}") from None
         except ValueError as exc:
             raise ApiError(400, "bad_json", f"the request body is not valid JSON: {exc}") from None
+        if json_depth(value) > MAX_JSON_DEPTH:
+            raise ApiError(
+                400,
+                "bad_json",
+                f"the request body's JSON is nested more than {MAX_JSON_DEPTH} levels deep",
+            )
+        if value is None:
+            raise ApiError(
+                422,
+                "invalid_input",
+                "the request body must be a JSON object, not null (send no body, or {}, for "
+                "the defaults)",
+            )
+        return value
 
     # responses
 
@@ -533,7 +615,8 @@ class ApiHandler(BaseHTTPRequestHandler):
         if self.close_connection:
             self.send_header("Connection", "close")
         self.end_headers()
-        self.wfile.write(data)
+        if self.command != "HEAD":  # a HEAD answer has headers only
+            self.wfile.write(data)
 
     def _json(self, status: int, value, headers: dict | None = None) -> None:
         data = json.dumps(value, allow_nan=False).encode()
@@ -542,6 +625,8 @@ class ApiHandler(BaseHTTPRequestHandler):
     def _error(self, status: int, code: str, message: str, headers: dict | None = None) -> None:
         if not self._body_read:
             self._discard_body()
+        if len(message) > MAX_MESSAGE_CHARS:
+            message = message[:MAX_MESSAGE_CHARS] + " … (cut)"
         try:
             self._json(status, {"error": {"code": code, "message": message}}, headers)
         except (BrokenPipeError, ConnectionResetError):
@@ -620,13 +705,6 @@ class ApiHandler(BaseHTTPRequestHandler):
         self._json(200, session.state())
 
     def h_run_step(self, session, body, session_id, step) -> None:
-        if step not in {s.name for s in self.server.manager.steps}:
-            raise ApiError(
-                404,
-                "unknown_step",
-                f"no plan step '{step}'; the steps are: "
-                f"{', '.join(s.name for s in self.server.manager.steps)}",
-            )
         job = session.run_step(step, {} if body is None else body)
         if job.finished:
             self._json(200, {"job": job.to_dict(), "state": session.state()})
@@ -782,6 +860,22 @@ def _is_ip(name: str) -> bool:
     return True
 
 
+def json_depth(value) -> int:
+    """How deeply arrays and objects nest in a parsed JSON value (a scalar: 0), counted
+    without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = (
+            item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        )
+        if children is None:
+            continue
+        deepest = max(deepest, depth)
+        stack.extend((c, depth + 1) for c in children if isinstance(c, dict | list))
+    return deepest
+
+
 def _reject_constant(name: str):
     raise ValueError(f"{name} is not a JSON number")
 
@@ -810,7 +904,7 @@ def openapi(manager: SessionManager) -> dict:
                     str(route.success): {
                         "description": "success",
                         "content": {
-                            route.media: (
+                            media: (
                                 {
                                     "schema": {
                                         "$ref": "#/components/schemas/"
@@ -819,6 +913,11 @@ def openapi(manager: SessionManager) -> dict:
                                 }
                                 if route.handler in RESPONSE_OF_HANDLER
                                 else {}
+                            )
+                            for media in (
+                                sorted(set(MEDIA_TYPES.values()))  # by the file's format
+                                if route.handler == "export"
+                                else [route.media]
                             )
                         },
                     },

@@ -453,6 +453,9 @@ class Session:
         spec = self._spec_by_name.get(name)
         if spec is None:
             raise NotFound(f"no plan step '{name}'; the steps are: {', '.join(self._spec_by_name)}")
+        with self._lock:  # busy or out of order says more than a schema error (checked again)
+            self._check_idle()
+            self._check_order(name, len(self._records))
         try:
             normalized = spec.normalize({} if inputs is None else inputs)
         except ValueError as exc:
@@ -578,6 +581,7 @@ class Session:
             job = Job(id=_new_id(), kind="restore", step=names[n - 1], inputs={})
             self._jobs[job.id] = job
             revision = self._revision
+            restored = list(self._records[:n])
         result: dict[str, Any] = {}
 
         def task(progress: Progress) -> None:
@@ -585,6 +589,12 @@ class Session:
             job.finish_done(lambda: result.update(zip(names[:n], values, strict=True)))
 
         self._run(job, task, wait=True)
+        with self._lock:
+            changed = self._records[:n] != restored
+        if changed:  # an undo or a new plan meanwhile: the values are not the plan's
+            raise Conflict(
+                "the plan changed while its values were being restored; retry", "plan_changed"
+            )
         return result
 
     def exports(self) -> list[dict]:
@@ -755,8 +765,14 @@ class Session:
         if job.status == "failed":
             error = job.error or "failed"
             if job.error_code != INTERNAL_ERROR:
-                raise InvalidInput(error)
+                raise InvalidInput(error)  # the job keeps its own error_code
             raise JobFailed(f"internal error ({job.error_type}): {error}")
+        if job.status != "done":  # cancelled (by a request or the server stopping)
+            raise Conflict(
+                f"job '{job.id}' ({job.kind}) was {job.status} before it finished: "
+                f"{job.message or job.status}; retry",
+                job.status,
+            )
 
     def _ensure_values(self, n: int, revision: int, progress) -> list[Any]:
         """Values of the first ``n`` steps, computing the uncached ones (worker thread

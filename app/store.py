@@ -5,9 +5,11 @@ request)::
 
     DATA_DIR/glossplan.sqlite3      the database (WAL journal: -wal and -shm files beside it)
     DATA_DIR/server.lock            held (flock) by the one process that uses the directory
-    DATA_DIR/scratch/               temporary files of exporters that can only write files
-                                    (emptied when a store opens; must be a real directory:
-                                    a link there is refused, never followed)
+    DATA_DIR/scratch/               temporary folders of exporters that can only write files
+                                    (named glossplan-export-*; those left by a process that
+                                    died are removed when a store opens, nothing else; must
+                                    be a real directory: a link there is refused, never
+                                    followed)
 
 Tables:
 
@@ -42,6 +44,9 @@ import platformdirs
 DB_NAME = "glossplan.sqlite3"
 LOCK_NAME = "server.lock"
 SCRATCH_NAME = "scratch"
+SCRATCH_PREFIX = "glossplan-export-"
+"""Prefix of the temporary folders in ``scratch/``: a store removes only those (a data
+directory may be an existing folder whose own ``scratch/`` holds someone's files)."""
 LIVE_JOB_STATUSES = ("queued", "running")
 
 _SCHEMA = """
@@ -130,8 +135,7 @@ class Store:
             ):
                 raise StoreError(
                     f"cannot use data directory {self.data_dir}: {self.scratch_dir} must be a "
-                    "plain directory (it is emptied on every start), not a link or a file; "
-                    "remove it"
+                    "plain directory, not a link or a file; remove it"
                 )
             self.scratch_dir.mkdir(exist_ok=True)
             self._lock_file = open(self.data_dir / LOCK_NAME, "a+")  # noqa: SIM115
@@ -144,7 +148,7 @@ class Store:
             raise StoreError(
                 f"data directory {self.data_dir} is in use by another glossplan process"
             ) from None
-        for leftover in self.scratch_dir.iterdir():  # from a process that died mid-export
+        for leftover in self.scratch_dir.glob(SCRATCH_PREFIX + "*"):  # a process died mid-export
             if leftover.is_dir() and not leftover.is_symlink():
                 shutil.rmtree(leftover, ignore_errors=True)
             else:

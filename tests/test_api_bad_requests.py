@@ -172,6 +172,29 @@ CASES = [
      {}, 404, "unknown_route", ""),
     ("data dir file as a route", "preop", "GET", "/glossplan.sqlite3", None, None, {}, 404,
      "unknown_route", ""),
+    # found by a review (20 December): each answered 500 or acted on a request it should refuse
+    ("nesting just under the parser's limit", "preop", "POST", S + "/steps/delineation", None,
+     b'{"points_mm": [[1, 2, 3], [1, 2, 3], ' + b"[" * 980 + b"]" * 980 + b"]}", J, 400,
+     "bad_json", "nested more than"),
+    ("nested value in a case", "preop", "PUT", S + "/plan", None,
+     b'{"format": "glossplan-case", "version": 1, "steps": [{"step": "preop", "inputs": '
+     b'{"element_volume_mm3": ' + b"[" * 500 + b"]" * 500 + b"}}]}", J, 400, "bad_json",
+     "nested"),
+    ("null body on a step", "empty", "POST", S + "/steps/preop", None, b"null", J, 422,
+     "invalid_input", "not null"),
+    ("unknown step with a form body", "preop", "POST", S + "/steps/tattoo", None, b"a=1",
+     {"Content-Type": "application/x-www-form-urlencoded"}, 404, "unknown_step", "tattoo"),
+    ("step out of order with bad inputs", "preop", "POST", S + "/steps/resection_volume",
+     {"apex_depth_mm": 1000}, None, {}, 409, "step_out_of_order", "delineation"),
+    ("a web page of another origin", "preop", "POST", "/api/sessions", None, None,
+     {"Origin": "http://evil.example"}, 403, "cross_origin", "evil.example"),
+    ("another origin running a step", "preop", "POST", S + "/steps/delineation",
+     {"points_mm": CHAIN}, None, {"Origin": "http://localhost:1"}, 403, "cross_origin",
+     "origin"),
+    ("an opaque origin", "preop", "GET", S, None, None, {"Origin": "null"}, 403,
+     "cross_origin", "null"),
+    ("OPTIONS is not a method of the API", "preop", "OPTIONS", S, None, None, {}, 405,
+     "method_not_allowed", "OPTIONS"),
 ]
 # fmt: on
 
@@ -271,3 +294,53 @@ def test_invalid_content_length_is_a_400(sessions):
         assert reply.startswith(b"HTTP/1.1 400"), reply[:200]
         assert b'"bad_request"' in reply and b"Content-Length" in reply
     assert _snapshot(c, session_id) == before
+
+
+def test_own_origin_is_served(sessions):
+    session_id, c = sessions["preop"]
+    r = c.get(f"/api/sessions/{session_id}", headers={"Origin": f"http://{c.host}:{c.port}"})
+    assert r.status == 200 and r.json()["step_reached"] == "preop"
+
+
+def test_head_gets_405_and_no_body(sessions):
+    session_id, c = sessions["preop"]
+    reply = _raw(
+        c,
+        (
+            f"HEAD /api/sessions/{session_id} HTTP/1.1\r\nHost: {c.host}:{c.port}\r\n"
+            f"Authorization: Bearer {c.token}\r\nConnection: close\r\n\r\n"
+        ).encode(),
+    )
+    head, _, rest = reply.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 405") and b"Allow: GET" in head, head
+    assert rest == b""
+
+
+def test_malformed_absolute_target_is_a_400(sessions):
+    _, c = sessions["preop"]
+    for target in ("http://[::1/api/steps", f"http://127.0.0.1:{c.port}]/api/steps"):
+        head = f"GET {target} HTTP/1.1\r\nHost: {c.host}:{c.port}\r\nConnection: close\r\n"
+        reply = _raw(c, head.encode() + b"\r\n")
+        assert reply.startswith(b"HTTP/1.1 400"), reply[:200]
+        assert b'"bad_request"' in reply
+
+
+def test_two_content_lengths_are_a_400_and_the_connection_closes(sessions):
+    _, c = sessions["preop"]
+    second = b"POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n"
+    reply = _raw(
+        c,
+        f"POST /api/sessions HTTP/1.1\r\nHost: {c.host}:{c.port}\r\n".encode()
+        + b"Content-Length: 2\r\nContent-Length: %d\r\n\r\n{}" % (2 + len(second))
+        + second,
+    )
+    assert reply.startswith(b"HTTP/1.1 400") and b"one Content-Length" in reply, reply[:300]
+    assert reply.count(b"HTTP/1.1 ") == 1  # the rest of the body was not read as a request
+
+
+def test_error_messages_do_not_echo_huge_input(sessions):
+    session_id, c = sessions["preop"]
+    r = c.get("/api/" + "x" * 20_000)
+    assert r.status == 404 and len(r.json()["error"]["message"]) < 500
+    r = c.post(f"/api/sessions/{session_id}/steps/delineation", {"points_mm": ["y" * 50_000]})
+    assert r.status == 422 and len(r.json()["error"]["message"]) <= 2100

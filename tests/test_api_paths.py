@@ -12,7 +12,7 @@ from test_api_client import Client, load_case, server  # noqa: F401 -- fixture
 
 from app.api import ApiServer, accepted_hosts
 from app.session import SessionManager
-from app.store import Store, StoreError
+from app.store import SCRATCH_PREFIX, Store, StoreError
 
 CASE = load_case("example_lateral_border.json")
 SECRET = b"glossplan-test-secret-4711"
@@ -147,10 +147,23 @@ def test_links_left_in_scratch_are_removed_not_followed(tmp_path):
     (outside / "file").write_bytes(SECRET)
     Store(tmp_path / "data").close()
     scratch = tmp_path / "data" / "scratch"
-    (scratch / "dir_link").symlink_to(outside, target_is_directory=True)
-    (scratch / "file_link").symlink_to(outside / "file")
-    (scratch / "leftover").mkdir()
-    (scratch / "leftover" / "mesh.vtu").write_bytes(b"x")
+    (scratch / f"{SCRATCH_PREFIX}dir_link").symlink_to(outside, target_is_directory=True)
+    (scratch / f"{SCRATCH_PREFIX}file_link").symlink_to(outside / "file")
+    (scratch / f"{SCRATCH_PREFIX}leftover").mkdir()
+    (scratch / f"{SCRATCH_PREFIX}leftover" / "mesh.vtu").write_bytes(b"x")
     Store(tmp_path / "data").close()
     assert list(scratch.iterdir()) == []
     assert (outside / "file").read_bytes() == SECRET
+
+
+def test_a_data_directory_keeps_files_that_glossplan_did_not_make(tmp_path):
+    """An existing folder used as the data directory may have a scratch/ of its own: only
+    glossplan's export folders are cleared from it."""
+    data_dir = tmp_path / "folder"
+    (data_dir / "scratch" / "notes").mkdir(parents=True)
+    (data_dir / "scratch" / "notes" / "thesis.txt").write_bytes(SECRET)
+    (data_dir / "scratch" / "draft.txt").write_bytes(SECRET)
+    Store(data_dir).close()
+    Store(data_dir).close()
+    assert (data_dir / "scratch" / "notes" / "thesis.txt").read_bytes() == SECRET
+    assert (data_dir / "scratch" / "draft.txt").read_bytes() == SECRET

@@ -298,3 +298,84 @@ def test_dragged_halfway_vertices_are_recorded_and_replayed(manager):
     other = new_session(manager)
     other.replay(plan, wait=True)
     assert other.state()["steps"] == s.state()["steps"]
+
+
+def _gated_manager(tmp_path):
+    """A manager whose pre-op step waits for ``gate`` before it computes, keeping the values
+    of one session only (so a second session's step drops the first one's)."""
+    from dataclasses import replace
+
+    from app.steps import registry
+
+    gate = threading.Event()
+    gate.set()
+    specs = list(registry())
+    real = specs[0].compute
+
+    def gated(inputs, previous, progress):
+        gate.wait(60)
+        progress.check()  # a cancel asked for while waiting takes effect here
+        return real(inputs, previous, progress)
+
+    specs[0] = replace(specs[0], compute=gated)
+    store = Store(tmp_path)
+    return store, SessionManager(store, steps=specs, max_cached_sessions=1), gate
+
+
+def _export_while_restoring(s, gate, meanwhile):
+    """Export the pre-op surface of ``s`` (whose values were dropped) and, once its restore
+    job runs, call ``meanwhile(job_id)`` and open the gate; returns what the export raised."""
+    started, raised = threading.Event(), []
+    restores = []
+
+    def on_event(event):
+        job = event.get("job") if event["type"] == "job" else None
+        if job and job["kind"] == "restore" and job["status"] == "running":
+            restores.append(job["job_id"])
+            started.set()
+
+    unsubscribe = s.subscribe(on_event)
+    gate.clear()
+
+    def export():
+        try:
+            s.export("preop", "surface", "stl")
+        except Exception as exc:  # noqa: BLE001 -- the test looks at it
+            raised.append(exc)
+
+    t = threading.Thread(target=export)
+    t.start()
+    assert started.wait(60)
+    meanwhile(restores[0])
+    gate.set()
+    t.join(120)
+    unsubscribe()
+    return raised
+
+
+def test_an_export_whose_restore_was_cancelled_says_so(tmp_path):
+    store, m, gate = _gated_manager(tmp_path)
+    s, other = new_session(m), new_session(m)
+    s.run_step("preop", STEPS[0]["inputs"])
+    other.run_step("preop", STEPS[0]["inputs"])  # drops the values of s
+    assert s.cached_step_count == 0
+    raised = _export_while_restoring(s, gate, s.cancel)
+    assert len(raised) == 1 and isinstance(raised[0], Conflict), raised
+    assert raised[0].code == "cancelled" and "retry" in raised[0].message
+    assert s.state()["step_reached"] == "preop"  # the plan is as it was
+    assert s.export("preop", "surface", "stl")[0]  # and a retry gets the file
+    m.close()
+    store.close()
+
+
+def test_an_export_of_a_step_undone_while_it_was_restored_is_refused(tmp_path):
+    store, m, gate = _gated_manager(tmp_path)
+    s, other = new_session(m), new_session(m)
+    s.run_step("preop", STEPS[0]["inputs"])
+    other.run_step("preop", STEPS[0]["inputs"])
+    raised = _export_while_restoring(s, gate, lambda job_id: s.undo())
+    assert len(raised) == 1 and isinstance(raised[0], Conflict), raised
+    assert raised[0].code == "plan_changed"
+    assert s.state()["step_reached"] is None
+    m.close()
+    store.close()

@@ -10,6 +10,7 @@ import meshio
 import numpy as np
 
 from app.steps.spec import MM
+from app.store import SCRATCH_PREFIX
 from sim.voxel import VoxelMesh
 
 MEDIA_TYPES = {
@@ -42,10 +43,12 @@ def mesh_file(mesh, fmt: str, scratch_dir: Path) -> bytes:
             point_data=mesh.point_data,
             cell_data=mesh.cell_data,
         )
-        with tempfile.TemporaryDirectory(dir=scratch_dir) as tmp:
+        with tempfile.TemporaryDirectory(prefix=SCRATCH_PREFIX, dir=scratch_dir) as tmp:
             path = Path(tmp) / "mesh.vtu"
             meshio.write(path, scaled, file_format="vtu")
             return path.read_bytes()
+    if fmt == "obj" and len(mesh.faces) == 0:  # trimesh writes "v" and "f" lines without data
+        return b"# an empty mesh: no vertices, no faces\n"
     scaled = mesh.copy()
     scaled.apply_scale(1.0 / MM)
     data = scaled.export(file_type=fmt)
