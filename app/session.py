@@ -487,7 +487,8 @@ class Session:
             job.finish_done(commit)
             self._evict()
 
-        return self._run(job, task, wait)
+        # a light step whose earlier steps are all light (so restoring them is quick too)
+        return self._run(job, task, wait, slot=any(s.heavy for s in self._steps[: index + 1]))
 
     def undo(self) -> dict:
         """Remove the last step; returns the new state. :class:`Conflict`
@@ -734,17 +735,18 @@ class Session:
             self._values = values
             self._revision += 1
 
-    def _run(self, job: Job, task, wait: bool) -> Job:
+    def _run(self, job: Job, task, wait: bool, slot: bool = True) -> Job:
         """Hand ``task`` to the worker as ``job``; with ``wait``, wait for it (raising its
-        failure)."""
-        self._submit(job, task)
+        failure). ``slot=False``: a light step, which runs without waiting for one of the
+        manager's computation slots."""
+        self._submit(job, task, slot)
         if wait:
             self._wait_or_raise(job)
         return job
 
-    def _submit(self, job: Job, task) -> None:
+    def _submit(self, job: Job, task, slot: bool = True) -> None:
         try:
-            self._worker.submit(job, task)
+            self._worker.submit(job, task, slot)
         except RuntimeError as exc:
             self._persist_job(job)
             with self._lock:

@@ -27,6 +27,7 @@ details are in the server log). A job that did not fail has all three ``None``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -154,7 +155,9 @@ class SessionWorker:
     final status, before its waiters wake; ``emit(event)`` publishes an event dict (a job's
     final event, and what subscribers emit in answer to it, also come before its waiters wake,
     so a caller that waited sees every event of the job before its own next ones); ``slots``
-    bounds concurrent computations across sessions.
+    bounds concurrent computations across sessions (a job submitted with ``slot=False``, a
+    light step of milliseconds that a request waits for, runs without one, so other sessions'
+    long jobs do not hold it up).
     """
 
     def __init__(
@@ -189,11 +192,11 @@ class SessionWorker:
         with self._lock:
             return self._thread is threading.current_thread()
 
-    def submit(self, job: Job, task: Task) -> None:
+    def submit(self, job: Job, task: Task, slot: bool = True) -> None:
         with self._lock:
             if self._closed:
                 raise RuntimeError("the session worker is closed")
-            self._queue.put((job, task))
+            self._queue.put((job, task, slot))
             if self._thread is None:
                 self._thread = threading.Thread(
                     target=self._run, name=f"glossplan-worker-{self._name}", daemon=True
@@ -231,8 +234,7 @@ class SessionWorker:
             if item is None:
                 self._drain()
                 return
-            job, task = item
-            self._execute(job, task)
+            self._execute(*item)
 
     def _drain(self) -> None:
         while True:
@@ -244,11 +246,11 @@ class SessionWorker:
                 item[0].request_cancel()
                 self._finish(item[0], "cancelled", "cancelled: the server is stopping")
 
-    def _execute(self, job: Job, task: Task) -> None:
+    def _execute(self, job: Job, task: Task, slot: bool = True) -> None:
         if job.cancel_requested:
             self._finish(job, "cancelled", "cancelled before it started")
             return
-        with self._slots:
+        with self._slots if slot else contextlib.nullcontext():
             with job._lock:
                 if job.cancel_requested:
                     cancelled = True

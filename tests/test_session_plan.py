@@ -379,3 +379,27 @@ def test_an_export_of_a_step_undone_while_it_was_restored_is_refused(tmp_path):
     assert s.state()["step_reached"] is None
     m.close()
     store.close()
+
+
+def test_light_steps_do_not_wait_for_other_sessions_long_jobs(tmp_path):
+    store = Store(tmp_path)
+    m = SessionManager(store, max_parallel=1)
+    s = new_session(m)
+    m._slots.acquire()  # another session's long job holds the only computation slot
+    try:
+        done = []
+        t = threading.Thread(
+            target=lambda: done.extend(s.run_step(x["step"], x["inputs"]) for x in STEPS[:3])
+        )
+        t.start()
+        t.join(60)
+        assert [j.status for j in done] == ["done"] * 3  # the light steps did not wait
+        heavy = s.run_step("resection", STEPS[3]["inputs"], wait=False)
+        time.sleep(0.3)
+        assert heavy.status == "queued"  # a heavy one waits for the slot
+    finally:
+        m._slots.release()
+    heavy.wait()
+    assert heavy.status == "done"
+    m.close()
+    store.close()
