@@ -38,6 +38,13 @@ def main(argv: list[str] | None = None) -> int:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"glossplan {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file named on the command line: a folder, no permission, ...
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"glossplan {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ArithmeticError as exc:  # a singular or indefinite system the solver cannot treat
+        print(f"glossplan {args.command}: the simulation failed: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"glossplan {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -106,6 +108,8 @@ def load_case(path: str | Path) -> dict:
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FileNotFoundError(f"no case file {str(path)!r}") from None
+    except OSError as exc:  # a folder, no permission
+        raise ValueError(f"cannot read case file {str(path)!r}: {exc.strerror or exc}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"case file {str(path)!r} is not valid JSON: {exc}") from None
 
@@ -121,10 +125,11 @@ def evaluate_case(
     from app.session import SessionError, load_case_schema, validate_case
     from app.steps import registry
 
-    if element_volume_mm3 is not None:
-        case = with_element_volume(case, element_volume_mm3)
     try:
         planned = validate_case(case, registry(), load_case_schema())
+        if element_volume_mm3 is not None:  # the case itself is valid; now the override
+            case = with_element_volume(case, element_volume_mm3)
+            planned = validate_case(case, registry(), load_case_schema())
     except SessionError as exc:
         raise ValueError(exc.message) from None
     names = [spec.name for spec, _ in planned]
@@ -334,7 +339,9 @@ def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
 def write_outputs(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]:
     """Write report.html, results.json, results.csv and ``meshes/*.stl`` (mm) into
     ``out_dir`` (created if needed); returns name -> path. The time to write them is the
-    ``report`` stage of results.json."""
+    ``report`` stage of results.json. Everything is written into a temporary folder inside
+    ``out_dir`` first and then renamed into place, so a failure while writing (a full disk)
+    leaves the folder's earlier files as they were."""
     from app.report import results_csv
 
     out = Path(out_dir)
@@ -344,23 +351,24 @@ def write_outputs(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path
     results = results_of(evaluation.name, evaluation.steps, evaluation.values, stages)
     page = report_html(results, evaluation.values)
     variants = dict(evaluation.steps)["maneuvers"]["fibrosis_variants"]
-    paths = {}
-    mesh_dir = out / "meshes"
-    mesh_dir.mkdir(exist_ok=True)
-    for name, mesh in meshes_of(evaluation.values, variants).items():
-        scaled = mesh.copy()
-        scaled.apply_scale(1.0 / MM)
-        path = mesh_dir / name
-        scaled.export(path, file_type="stl")
-        paths[name] = path
-    results["stages"]["report"] = time.perf_counter() - start
-    paths["results.csv"] = out / "results.csv"
-    paths["results.csv"].write_text(results_csv(results), encoding="utf-8")
-    paths["results.json"] = out / "results.json"
-    paths["results.json"].write_text(json.dumps(results, indent=2), encoding="utf-8")
-    paths["report.html"] = out / "report.html"
-    paths["report.html"].write_text(page, encoding="utf-8")
-    return paths
+    with tempfile.TemporaryDirectory(prefix=".glossplan-writing-", dir=out) as tmp:
+        staged = Path(tmp)
+        (staged / "meshes").mkdir()
+        names = {}
+        for name, mesh in meshes_of(evaluation.values, variants).items():
+            scaled = mesh.copy()
+            scaled.apply_scale(1.0 / MM)
+            scaled.export(staged / "meshes" / name, file_type="stl")
+            names[name] = Path("meshes") / name
+        results["stages"]["report"] = time.perf_counter() - start
+        (staged / "results.csv").write_text(results_csv(results), encoding="utf-8")
+        (staged / "results.json").write_text(json.dumps(results, indent=2), encoding="utf-8")
+        (staged / "report.html").write_text(page, encoding="utf-8")
+        names.update({n: Path(n) for n in ("results.csv", "results.json", "report.html")})
+        (out / "meshes").mkdir(exist_ok=True)
+        for relative in names.values():
+            os.replace(staged / relative, out / relative)
+    return {name: out / relative for name, relative in names.items()}
 
 
 def session_report(session) -> tuple[dict, str]:

@@ -154,15 +154,24 @@ class Store:
             else:
                 leftover.unlink(missing_ok=True)  # a link goes, never what it points to
         self._lock = threading.Lock()
-        self._conn = sqlite3.connect(
-            self.data_dir / DB_NAME, check_same_thread=False, isolation_level=None
-        )
-        self._conn.execute("PRAGMA journal_mode=WAL")
-        self._conn.execute("PRAGMA synchronous=FULL")
-        self._conn.execute("PRAGMA foreign_keys=ON")
-        self._conn.executescript(_SCHEMA)
-        self._add_job_columns()
-        self.recovered_jobs = self._recover()
+        try:
+            self._conn = sqlite3.connect(
+                self.data_dir / DB_NAME, check_same_thread=False, isolation_level=None
+            )
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.execute("PRAGMA foreign_keys=ON")
+            self._conn.executescript(_SCHEMA)
+            self._add_job_columns()
+            self.recovered_jobs = self._recover()
+        except sqlite3.Error as exc:  # not a database, a folder in its place, ...
+            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+            self._lock_file.close()
+            raise StoreError(
+                f"cannot use data directory {self.data_dir}: its database "
+                f"{self.data_dir / DB_NAME} cannot be opened ({exc}); move it away to start "
+                "with an empty one"
+            ) from None
 
     @property
     def scratch_dir(self) -> Path:

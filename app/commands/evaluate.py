@@ -7,7 +7,11 @@ from __future__ import annotations
 import math
 import sys
 import time
-from pathlib import Path
+
+from app.commands.outputs import add_overwrite, output_folder
+
+WRITES = ("report.html", "results.json", "results.csv", "meshes/*")
+"""What ``evaluate`` writes into ``--out`` (:func:`app.evaluate.write_outputs`)."""
 
 
 def add_parser(sub) -> None:
@@ -25,6 +29,7 @@ def add_parser(sub) -> None:
         "mm^3 (e.g. 141 for a quick coarse run; default: the case's)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress in the terminal")
+    add_overwrite(p)
     p.set_defaults(run=run)
 
 
@@ -69,13 +74,7 @@ def run(args) -> int:
             f"--element-volume must be a positive number, got {args.element_volume} mm^3"
         )
     case = load_case(args.case)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {args.out!r} is a file, not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)  # fails now, not after the whole evaluation
-    except OSError as exc:
-        raise ValueError(f"--out {args.out!r}: cannot make the folder ({exc.strerror})") from None
+    output_folder(args.out, WRITES, args.overwrite)  # fails now, not after the evaluation
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
     try:
         evaluation = evaluate_case(case, args.element_volume, progress)

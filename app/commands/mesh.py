@@ -31,14 +31,26 @@ def load_surface_mm(path: str):
     """A closed surface from a mesh file in millimetres, returned in metres."""
     import trimesh
 
+    from sim.intersections import count_self_intersections
     from sim.surface import check_closed_surface
 
     try:
         mesh = trimesh.load(path, force="mesh")
     except (OSError, ValueError) as exc:
         raise ValueError(f"cannot read surface {path!r}: {exc}") from exc
+    except NotImplementedError:  # trimesh: an unknown file type
+        raise ValueError(
+            f"cannot read surface {path!r}: not a mesh file type trimesh reads (use STL, PLY "
+            "or OBJ)"
+        ) from None
     mesh = trimesh.Trimesh(mesh.vertices * 1e-3, mesh.faces, process=True)
     check_closed_surface(mesh)
+    crossings = count_self_intersections(mesh.vertices, mesh.faces)
+    if crossings:
+        raise ValueError(
+            f"surface {path!r} intersects itself ({crossings} crossing triangle pairs): the "
+            "inside of such a surface is not defined; repair or union it first"
+        )
     return mesh
 
 

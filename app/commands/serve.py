@@ -38,6 +38,13 @@ def start_ui_service(manager, args) -> Service:
     from app.ui.app import start_ui
 
     server = start_ui(manager, args.host, args.port)
+    if args.port != 0 and server.get_port() != args.port:  # viser moved to the next free port
+        taken = server.get_port()
+        server.stop()
+        raise OSError(
+            f"the UI port {args.port} is in use (by another program or another glossplan); "
+            f"pick another with --port (viser had moved to {taken})"
+        )
     return Service("UI", f"http://{args.host}:{server.get_port()}/", server.stop)
 
 
@@ -98,6 +105,8 @@ def run(args) -> int:
         )
     if args.max_sessions < 1:
         raise CliError(f"--max-sessions must be at least 1, got {args.max_sessions}")
+    if args.data_dir is not None and not args.data_dir.strip():
+        raise CliError("--data-dir is empty: name the folder for the saved plans")
     try:
         store = Store(args.data_dir)
     except StoreError as exc:

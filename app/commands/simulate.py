@@ -9,11 +9,20 @@ Lengths in the output are millimetres (``_mm``).
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+MAX_BULK_MODULUS = 1e10
+"""Largest ``--bulk-modulus``, Pa: 10^7 times the tongue's shear coefficient C10 = 1037 Pa
+(the solver is verified to 10^5 times; far beyond, the tangent is singular in floating
+point or the volume constraint swamps every other force)."""
+MAX_DYNAMIC_S = 60.0
+"""Longest ``--dynamic`` run, s of simulated time (a tongue movement takes about one)."""
 
 MM3 = 1e-9  # m^3 per mm^3
 
@@ -123,12 +132,34 @@ def check_arguments(args) -> None:
     parse_muscles(args.muscle)
     if args.model == "voxel" and not args.element_volume > 0:
         raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
-    if args.bulk_modulus is not None and not (
-        np.isfinite(args.bulk_modulus) and args.bulk_modulus > 0
-    ):
-        raise ValueError(f"--bulk-modulus must be positive, got {args.bulk_modulus} Pa")
-    if args.dynamic is not None and not (np.isfinite(args.dynamic) and args.dynamic > 0):
-        raise ValueError(f"--dynamic must be a positive number of seconds, got {args.dynamic}")
+    if args.bulk_modulus is not None and not (0 < args.bulk_modulus <= MAX_BULK_MODULUS):
+        raise ValueError(
+            f"--bulk-modulus must be in (0, {MAX_BULK_MODULUS:g}] Pa, got {args.bulk_modulus} Pa"
+        )
+    if args.dynamic is not None and not (0 < args.dynamic <= MAX_DYNAMIC_S):
+        raise ValueError(
+            f"--dynamic must be a number of seconds in (0, {MAX_DYNAMIC_S:g}], got {args.dynamic}"
+        )
+    if args.trajectory is not None:
+        check_writable_file(args.trajectory, "--trajectory")
+        if Path(args.trajectory).resolve() == Path(args.excitations).resolve():
+            raise ValueError(
+                f"--trajectory {args.trajectory!r} is the --excitations file: it would be "
+                "overwritten; name another file"
+            )
+
+
+def check_writable_file(path: str, option: str) -> None:
+    """Refuse, before the work, an output file that cannot be written: a folder, a missing
+    folder, or no permission (ValueError naming ``option``)."""
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"{option} {path!r} is a folder, not a file")
+    folder = target.parent
+    if not folder.is_dir():
+        raise ValueError(f"{option} {path!r}: there is no folder {str(folder)!r}")
+    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise ValueError(f"{option} {path!r}: no permission to write there")
 
 
 def build_setup(args) -> SimulationSetup:

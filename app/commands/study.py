@@ -9,9 +9,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from app.commands.outputs import add_overwrite, output_folder
+
 
 def _add_out(p) -> None:
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_overwrite(p)
 
 
 def _add_muscle_options(p) -> None:
@@ -36,12 +39,7 @@ def _groups(arg: str | None) -> tuple[str, ...]:
     return groups
 
 
-def _out_dir(arg) -> Path:
-    """``--out`` as a path; ValueError if it exists and is not a folder."""
-    out = Path(arg)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
-    return out
+ELEMENT_SIZE_WRITES = ("element_size.csv", "element_size.png", "element_size.json")
 
 
 def _add_element_size(p) -> None:
@@ -64,12 +62,11 @@ def _run_element_size(args) -> int:
     if not volumes or any(not v > 0 for v in volumes):
         raise ValueError(f"--element-volumes must be positive, got {args.element_volumes}")
     groups = _groups(args.groups)
-    out = _out_dir(args.out)
+    out = output_folder(args.out, ELEMENT_SIZE_WRITES, args.overwrite)
     log = None if args.json else (lambda msg: print(f"  solving {msg}", flush=True))
     study = element_size_study(
         groups=groups, element_volumes_mm3=volumes, gravity=not args.no_gravity, progress=log
     )
-    out.mkdir(parents=True, exist_ok=True)
     write_csv(study, out / "element_size.csv")
     write_png(study, out / "element_size.png")
     summary = study.to_json()
@@ -122,7 +119,12 @@ def _run_reference_comparison(args) -> int:
 
     volume = _element_volume(args)
     groups = _groups(args.groups)
-    out = _out_dir(args.out)
+    out = output_folder(
+        args.out,
+        ("reference_comparison.csv", "reference_comparison.json")
+        + tuple(f"contours_{g}.png" for g in groups),
+        args.overwrite,
+    )
     log = None if args.json else (lambda g: print(f"  comparing {g}", flush=True))
     study = reference_comparison(groups, volume, gravity=not args.no_gravity, progress=log)
     write_outputs(study, out)
@@ -163,14 +165,11 @@ def _run_calibrate_muscles(args) -> int:
     if args.sweeps < 1:
         raise ValueError(f"--sweeps must be at least 1, got {args.sweeps}")
     initial = load_calibration(args.initial).factors if args.initial else None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+    out = output_folder(args.out, (CALIBRATION_PATH.name,), args.overwrite)
     log = None if args.json else (lambda msg: print(f"  {msg}", flush=True))
     calibration, _ = calibrate_muscles(
         volume, sweeps=args.sweeps, initial_factors=initial, progress=log
     )
-    out.mkdir(parents=True, exist_ok=True)
     path = write_calibration(calibration, out / CALIBRATION_PATH.name)
     if args.json:
         print(json.dumps(calibration.to_json(), indent=2))

@@ -52,7 +52,11 @@ def ensure_device(device: str | None) -> str:
         if device not in _ready:
             wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # stdout stays clean
             wp.init()
-            if not wp.is_device_available(wp.get_device(device)):
+            try:
+                available = wp.is_device_available(wp.get_device(device))
+            except RuntimeError as exc:  # e.g. "cuda" on a machine without CUDA
+                raise ValueError(f"Warp device {device!r} is not available: {exc}") from None
+            if not available:
                 raise ValueError(f"Warp device {device!r} is not available")
             wp.load_module(device=device)
             _ready.add(device)

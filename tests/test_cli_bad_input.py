@@ -1,0 +1,142 @@
+"""Bad command lines that a review found (20 December): each gets a one-line message and a
+non-zero status before any long computation, no traceback, and no file of the user's is
+overwritten or lost."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+PATIENT = str(CASES / "patient_t1_right.json")
+
+
+def refused(capsys, argv, words, status=2):
+    assert main(argv) == status
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert words.lower() in err.lower(), err
+    return err
+
+
+def test_evaluate_refuses_an_empty_out(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    refused(capsys, ["evaluate", PATIENT, "--out", "", "--quiet"], "--out is empty")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_evaluate_keeps_an_earlier_report_unless_told(capsys, tmp_path):
+    out = tmp_path / "report"
+    (out / "meshes").mkdir(parents=True)
+    (out / "report.html").write_text("the surgeon's earlier report")
+    (out / "meshes" / "postop.stl").write_text("solid x")
+    (out / "notes.txt").write_text("mine")
+    refused(capsys, ["evaluate", PATIENT, "--out", str(out), "--quiet"], "--overwrite")
+    assert (out / "report.html").read_text() == "the surgeon's earlier report"
+    assert (out / "meshes" / "postop.stl").read_text() == "solid x"
+
+
+def test_evaluate_checks_the_case_itself_before_an_element_volume_override(capsys, tmp_path):
+    case = json.loads(Path(PATIENT).read_text())
+    case["steps"][0]["inputs"]["element_volume_mm3"] = -1
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(case))
+    argv = ["evaluate", str(path), "--out", str(tmp_path / "o"), "--element-volume", "141"]
+    refused(capsys, argv + ["--quiet"], "minimum")
+
+
+def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):
+    refused(capsys, ["evaluate", str(tmp_path), "--out", str(tmp_path / "o")], "case file")
+
+
+def test_study_checks_its_out_before_it_computes(capsys, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    argv = ["study", "element-size", "--groups", "SL", "--element-volumes", "141", "--out"]
+    refused(capsys, argv + [str(tmp_path / "afile" / "sub")], "cannot write")
+    (tmp_path / "done").mkdir()
+    (tmp_path / "done" / "element_size.csv").write_text("earlier")
+    refused(capsys, argv + [str(tmp_path / "done")], "element_size.csv")
+    assert (tmp_path / "done" / "element_size.csv").read_text() == "earlier"
+
+
+def test_trajectory_may_not_overwrite_the_excitations(capsys, tmp_path):
+    schedule = tmp_path / "mine.csv"
+    schedule.write_text("time,GGP\n0,0\n0.02,0.2\n")
+    base = ["simulate", "--element-volume", "141", "--excitations", str(schedule)]
+    base += ["--dynamic", "0.02", "--trajectory"]
+    refused(capsys, base + [str(schedule)], "would be overwritten")
+    assert schedule.read_text() == "time,GGP\n0,0\n0.02,0.2\n"
+    (tmp_path / "dir.csv").mkdir()
+    refused(capsys, base + [str(tmp_path / "dir.csv")], "is a folder")
+    refused(capsys, base + [str(tmp_path / "no" / "t.csv")], "no folder")
+
+
+def test_excitations_that_are_a_folder(capsys, tmp_path):
+    argv = ["simulate", "--element-volume", "141", "--excitations", str(tmp_path)]
+    refused(capsys, argv + ["--dynamic", "0.01"], str(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--bulk-modulus", "1e15"], "--bulk-modulus must be in"),
+        (["--bulk-modulus", "nan"], "--bulk-modulus must be in"),
+        (["--dynamic", "1e300"], "--dynamic must be"),
+    ],
+)
+def test_simulate_bounds(capsys, extra, words):
+    refused(capsys, ["simulate", "--gravity-only", "--element-volume", "141", *extra], words)
+
+
+def test_surface_of_an_unknown_type(capsys, tmp_path):
+    (tmp_path / "x.txt").write_text("not a mesh")
+    refused(capsys, ["mesh", "--surface", str(tmp_path / "x.txt")], "STL, PLY or OBJ")
+
+
+def test_a_self_intersecting_surface_is_refused(capsys, tmp_path):
+    import trimesh
+
+    a = trimesh.creation.box(extents=(40, 40, 40))
+    b = trimesh.creation.box(extents=(40, 40, 40))
+    b.apply_translation((20, 0, 0))
+    path = tmp_path / "overlap.stl"
+    trimesh.util.concatenate([a, b]).export(path)
+    argv = ["mesh", "--surface", str(path), "--element-volume", "141"]
+    refused(capsys, argv, "intersects itself")
+
+
+def test_an_unavailable_device_is_a_message(capsys):
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    if wp.is_cuda_available():
+        pytest.skip("this machine has CUDA")
+    argv = ["simulate", "--gravity-only", "--element-volume", "141", "--device", "cuda"]
+    refused(capsys, argv, "not available")
+
+
+def test_serve_refuses_a_bad_database_and_an_empty_data_dir(capsys, tmp_path):
+    (tmp_path / "glossplan.sqlite3").write_text("not a database")
+    refused(capsys, ["serve", "--api-port", "0", "--data-dir", str(tmp_path)], "database")
+    refused(capsys, ["serve", "--data-dir", " "], "--data-dir is empty")
+
+
+def test_serve_refuses_a_busy_ui_port(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        argv = ["serve", "--port", str(port), "--api-port", "0", "--data-dir", str(tmp_path)]
+        done = subprocess.run(
+            [sys.executable, "-m", "app", *argv], capture_output=True, text=True, timeout=120
+        )
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert f"UI port {port} is in use" in done.stderr and "Traceback" not in done.stderr
