@@ -30,6 +30,6 @@ def test_simulate_reference_under_gravity_json(capsys):
 
 def test_simulate_rejects_bad_arguments(capsys):
     assert main(["simulate", "--gravity-only", "--bulk-modulus", "-5"]) == 2
-    assert "--bulk-modulus must be positive" in capsys.readouterr().err
+    assert "--bulk-modulus must be in (0," in capsys.readouterr().err
     assert main(["simulate", "--model", "reference"]) == 2
     assert "--gravity-only" in capsys.readouterr().err
