@@ -140,3 +140,25 @@ def test_serve_refuses_a_busy_ui_port(tmp_path):
         )
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert f"UI port {port} is in use" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_excitation_file_messages_name_the_file_and_show_plain_numbers(tmp_path):
+    from sim.muscles.model import ExcitationError, reference_model
+    from sim.muscles.schedule import read_schedule
+
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes("time,GGP\n0,0\n0.1,0.2\n".encode("utf-8-sig"))  # as spreadsheets save
+    assert read_schedule(bom).names == ("GGP",)
+    back = tmp_path / "back.csv"
+    back.write_text("time,GGP\n0.1,0\n0,0.2\n")
+    with pytest.raises(ExcitationError, match="back.csv: the time column"):
+        read_schedule(back)
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"\xff\xfe\x00\x81")
+    with pytest.raises(ExcitationError, match="binary.csv: not a text"):
+        read_schedule(binary)
+    high = tmp_path / "high.csv"
+    high.write_text("time,GGP\n0,0\n0.1,1.5\n")
+    model = reference_model()
+    with pytest.raises(ExcitationError, match=r"must lie in \[0, 1\], got 1\.5$"):
+        read_schedule(high).validate(model.bundle_names)

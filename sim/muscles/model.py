@@ -165,7 +165,7 @@ def excitation_vector(
                 f"excitation of {name!r} must be a number in [0, 1], got {value!r}"
             ) from None
         if not np.isfinite(v) or v < 0.0 or v > 1.0:
-            raise ExcitationError(f"excitation of {name!r} must lie in [0, 1], got {value!r}")
+            raise ExcitationError(f"excitation of {name!r} must lie in [0, 1], got {v!r}")
         hit = [i for i, b in enumerate(bundle_names) if b == name or bundle_group(b) == name]
         if not hit:
             groups = ", ".join(g for g in GROUPS if g in known)

@@ -68,8 +68,11 @@ class ExcitationSchedule:
 def read_schedule(path: str | Path) -> ExcitationSchedule:
     """Read a CSV with a ``time`` column (s) and one column per group or bundle."""
     path = Path(path)
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # (a BOM is no column name)
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError:
+        raise ExcitationError(f"{path}: not a text (UTF-8) CSV file") from None
     rows = [r for r in rows if any(c.strip() for c in r)]
     if not rows:
         raise ExcitationError(f"{path}: empty excitation file")
@@ -93,7 +96,10 @@ def read_schedule(path: str | Path) -> ExcitationSchedule:
     ti = header.index("time")
     names = tuple(h for k, h in enumerate(header) if k != ti)
     values = np.delete(data, ti, axis=1)
-    return ExcitationSchedule(data[:, ti], names, values)
+    try:
+        return ExcitationSchedule(data[:, ti], names, values)
+    except ExcitationError as exc:
+        raise ExcitationError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)
