@@ -114,22 +114,19 @@ def load_case(path: str | Path) -> dict:
         raise ValueError(f"case file {str(path)!r} is not valid JSON: {exc}") from None
 
 
-def evaluate_case(
-    case: Mapping,
-    element_volume_mm3: float | None = None,
-    progress: Progress = _quiet,
-) -> Evaluation:
-    """Run every step of ``case`` (a case-file dict reaching the ``maneuvers`` step) with the
-    step registry's computations; ``element_volume_mm3`` overrides the FE element volume.
-    Raises ``ValueError`` naming the problem for a bad case."""
+def planned_steps(case: Mapping, element_volume_mm3: float | None = None) -> list[tuple]:
+    """The validated ``(step spec, inputs)`` of a case that an evaluation can run: the case
+    file as it is, then with ``element_volume_mm3`` overriding its FE element volume, and
+    reaching the ``maneuvers`` step; ``ValueError`` naming the first problem."""
     from app.session import SessionError, load_case_schema, validate_case
     from app.steps import registry
 
     try:
         planned = validate_case(case, registry(), load_case_schema())
         if element_volume_mm3 is not None:  # the case itself is valid; now the override
-            case = with_element_volume(case, element_volume_mm3)
-            planned = validate_case(case, registry(), load_case_schema())
+            planned = validate_case(
+                with_element_volume(case, element_volume_mm3), registry(), load_case_schema()
+            )
     except SessionError as exc:
         raise ValueError(exc.message) from None
     names = [spec.name for spec, _ in planned]
@@ -138,6 +135,19 @@ def evaluate_case(
             f"the case stops after step '{names[-1] if names else None}'; an evaluation needs "
             "every step up to 'maneuvers' (see cases/README.md)"
         )
+    return planned
+
+
+def evaluate_case(
+    case: Mapping,
+    element_volume_mm3: float | None = None,
+    progress: Progress = _quiet,
+) -> Evaluation:
+    """Run every step of ``case`` (a case-file dict reaching the ``maneuvers`` step) with the
+    step registry's computations; ``element_volume_mm3`` overrides the FE element volume.
+    Raises ``ValueError`` naming the problem for a bad case (:func:`planned_steps`)."""
+    planned = planned_steps(case, element_volume_mm3)
+    names = [spec.name for spec, _ in planned]
     weights = [STAGE_WEIGHTS.get(n, 1.0) for n in names]
     total = sum(weights)
     values: dict[str, Any] = {}

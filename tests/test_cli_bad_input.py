@@ -50,6 +50,7 @@ def test_evaluate_checks_the_case_itself_before_an_element_volume_override(capsy
     path.write_text(json.dumps(case))
     argv = ["evaluate", str(path), "--out", str(tmp_path / "o"), "--element-volume", "141"]
     refused(capsys, argv + ["--quiet"], "minimum")
+    assert not (tmp_path / "o").exists()  # a refused case makes no folder
 
 
 def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):

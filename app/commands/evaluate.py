@@ -65,7 +65,7 @@ class TerminalProgress:
 
 
 def run(args) -> int:
-    from app.evaluate import evaluate_case, load_case, warnings_of, write_outputs
+    from app.evaluate import evaluate_case, load_case, planned_steps, warnings_of, write_outputs
 
     if args.element_volume is not None and not (
         math.isfinite(args.element_volume) and args.element_volume > 0
@@ -74,6 +74,7 @@ def run(args) -> int:
             f"--element-volume must be a positive number, got {args.element_volume} mm^3"
         )
     case = load_case(args.case)
+    planned_steps(case, args.element_volume)  # a bad case makes no folder
     output_folder(args.out, WRITES, args.overwrite)  # fails now, not after the evaluation
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
     try:
