@@ -163,3 +163,11 @@ def test_excitation_file_messages_name_the_file_and_show_plain_numbers(tmp_path)
     model = reference_model()
     with pytest.raises(ExcitationError, match=r"must lie in \[0, 1\], got 1\.5$"):
         read_schedule(high).validate(model.bundle_names)
+
+
+def test_a_group_and_its_bundle_show_what_the_model_takes(capsys):
+    argv = ["simulate", "--model", "reference", "--muscle", "GGP=0.5", "--muscle", "GGP_L=0.7"]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["excitations"] == {"GGP": 0.5, "GGP_L": 0.7}  # as given
+    assert out["bundle_excitations"] == {"GGP_L": 1.0, "GGP_R": 0.5}  # summed, capped at 1

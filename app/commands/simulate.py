@@ -12,7 +12,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -93,12 +93,15 @@ def add_parser(sub) -> None:
 @dataclass(frozen=True)
 class SimulationSetup:
     """What to simulate: an FE model, its loads, and how to find the tongue tip (a function
-    of nodal positions (N, 3) m returning (3,) m)."""
+    of nodal positions (N, 3) m returning (3,) m); ``bundle_excitations``: each excited
+    bundle's excitation as the model takes it (a group's value plus a bundle's own, capped
+    at 1), for a --muscle run."""
 
     label: str
     model: object  # sim.fem.model.FEModel
     loads: object  # sim.fem.loads.Loads
     tip: Callable[[np.ndarray], np.ndarray]
+    bundle_excitations: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -248,6 +251,7 @@ def summarize(setup: SimulationSetup, outcome: SimulationOutcome, args) -> dict:
         "volume_change_percent": (volume1 / volume0 - 1.0) * 100.0,
         "gravity": not args.no_gravity,
         "excitations": dict(parse_muscles(args.muscle)),
+        "bundle_excitations": setup.bundle_excitations,
         "excitation_file": args.excitations,
         "trajectory_file": args.trajectory,
         "converged": bool(outcome.converged),
@@ -333,7 +337,11 @@ def muscle_setup(args, material) -> SimulationSetup:
         else f"voxel mesh, {args.element_volume:g} mm^3 elements, element muscles"
     )
     return SimulationSetup(
-        label=label, model=model, loads=Loads(forces=string_terms(tm, u)), tip=tm.tip_position
+        label=label,
+        model=model,
+        loads=Loads(forces=string_terms(tm, u)),
+        tip=tm.tip_position,
+        bundle_excitations={b: float(v) for b, v in zip(tm.bundle_names, u, strict=True) if v},
     )
 
 
