@@ -410,7 +410,7 @@ class ApiHandler(BaseHTTPRequestHandler):
             path = self._target_path()
             self._check_origin()
             route, params = self._match(method, path)
-            if route.handler == "run_step":  # an unknown step is 404 whatever its body
+            if "step" in params:  # a path's step names a plan step: 404 before the body is read
                 self._check_step(params["step"])
             session = self._session(params["session_id"]) if route.auth else None
             body = self._read_body(route.body is not None)

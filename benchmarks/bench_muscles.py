@@ -80,6 +80,7 @@ def main() -> None:
                 "voxel", volume, args.muscle, args.device, args.repeats
             ),
         }
+        cases[f"voxel{volume:g}_{args.muscle}"]["goal_s"] = 2.0 if volume == 16.0 else None
     out = {
         "benchmark": "muscles",
         "device": args.device,
@@ -88,7 +89,6 @@ def main() -> None:
         "muscle": args.muscle,
         "excitation": 0.5,
         "cases": cases,
-        "goal_s": {f"voxel16_{args.muscle}": 2.0},
         "machine_state": watch.record(),
     }
     print(json.dumps(out, indent=2))

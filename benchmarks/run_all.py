@@ -40,8 +40,7 @@ UNITS = {"_s": "s", "_seconds": "s", "_ms": "ms"}
 
 def goals(record: dict, path: str = "") -> list[dict]:
     """Every (median, goal) pair in a benchmark's JSON: a dict holding ``median<unit>`` and
-    ``goal<unit>`` (unit ``_s``, ``_seconds`` or ``_ms``) with a goal that is not None; the
-    median of a case whose goal sits in a top-level ``goal_s`` map ({case: seconds}) too."""
+    ``goal<unit>`` (unit ``_s``, ``_seconds`` or ``_ms``) with a goal that is not None."""
     rows = []
     for suffix, unit in UNITS.items():
         median, goal = record.get("median" + suffix), record.get("goal" + suffix)
@@ -55,22 +54,8 @@ def goals(record: dict, path: str = "") -> list[dict]:
                     "met": median <= goal,
                 }
             )
-    top = record.get("goal_s")
-    if isinstance(top, dict) and isinstance(record.get("cases"), dict):
-        for case, goal in top.items():
-            median = record["cases"].get(case, {}).get("median_s")
-            if isinstance(median, int | float):
-                rows.append(
-                    {
-                        "what": f"{path}cases.{case}",
-                        "median": median,
-                        "goal": goal,
-                        "unit": "s",
-                        "met": median <= goal,
-                    }
-                )
     for key, value in record.items():
-        if isinstance(value, dict) and key != "goal_s":
+        if isinstance(value, dict):
             rows.extend(goals(value, f"{path}{key}."))
     return rows
 

@@ -10,7 +10,7 @@ import time
 
 from app.commands.outputs import add_overwrite, output_folder
 
-WRITES = ("report.html", "results.json", "results.csv", "meshes/*")
+WRITES = ("report.html", "results.json", "results.csv", "meshes/*")  # main file first
 """What ``evaluate`` writes into ``--out`` (:func:`app.evaluate.write_outputs`)."""
 
 

@@ -1,9 +1,11 @@
-"""The output folder of a command (``--out DIR``), checked before the command computes
-anything: the work of minutes must not end in an error about the folder, and no file a user
-already has is overwritten unless they ask for it (``--overwrite``)."""
+"""The output paths of a command (``--out DIR``, ``--trajectory FILE``), checked before the
+command computes anything: the work of minutes must not end in an error about where to write
+it, and no file a user already has in an output folder is overwritten unless they ask for it
+(``--overwrite``)."""
 
 from __future__ import annotations
 
+import os
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -29,12 +31,12 @@ def output_folder(arg, writes: Iterable[str], overwrite: bool = False) -> Path:
     out = Path(text)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {text!r} is a file, not a folder")
-    taken = sorted(
+    taken = [  # in the order the command writes them, so its main file comes first
         str(p.relative_to(out))
         for pattern in writes
-        for p in (out.glob(pattern) if out.is_dir() else ())
+        for p in (sorted(out.glob(pattern)) if out.is_dir() else ())
         if p.is_file()
-    )
+    ]
     if taken and not overwrite:
         shown = ", ".join(taken[:4]) + (f" and {len(taken) - 4} more" if len(taken) > 4 else "")
         raise ValueError(
@@ -48,3 +50,16 @@ def output_folder(arg, writes: Iterable[str], overwrite: bool = False) -> Path:
     except OSError as exc:
         raise ValueError(f"--out {text!r}: cannot write there ({exc.strerror or exc})") from None
     return out
+
+
+def output_file(path: str, option: str) -> None:
+    """Refuse, before the work, an output file that cannot be written: a folder, a missing
+    folder, or no permission (ValueError naming ``option``)."""
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"{option} {path!r} is a folder, not a file")
+    folder = target.parent
+    if not folder.is_dir():
+        raise ValueError(f"{option} {path!r}: there is no folder {str(folder)!r}")
+    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise ValueError(f"{option} {path!r}: no permission to write there")

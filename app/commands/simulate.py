@@ -9,13 +9,14 @@ Lengths in the output are millimetres (``_mm``).
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from app.commands.outputs import output_file
 
 MAX_BULK_MODULUS = 1e10
 """Largest ``--bulk-modulus``, Pa: 10^7 times the tongue's shear coefficient C10 = 1037 Pa
@@ -144,25 +145,12 @@ def check_arguments(args) -> None:
             f"--dynamic must be a number of seconds in (0, {MAX_DYNAMIC_S:g}], got {args.dynamic}"
         )
     if args.trajectory is not None:
-        check_writable_file(args.trajectory, "--trajectory")
+        output_file(args.trajectory, "--trajectory")
         if Path(args.trajectory).resolve() == Path(args.excitations).resolve():
             raise ValueError(
                 f"--trajectory {args.trajectory!r} is the --excitations file: it would be "
                 "overwritten; name another file"
             )
-
-
-def check_writable_file(path: str, option: str) -> None:
-    """Refuse, before the work, an output file that cannot be written: a folder, a missing
-    folder, or no permission (ValueError naming ``option``)."""
-    target = Path(path)
-    if target.is_dir():
-        raise ValueError(f"{option} {path!r} is a folder, not a file")
-    folder = target.parent
-    if not folder.is_dir():
-        raise ValueError(f"{option} {path!r}: there is no folder {str(folder)!r}")
-    if not os.access(folder, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
-        raise ValueError(f"{option} {path!r}: no permission to write there")
 
 
 def build_setup(args) -> SimulationSetup:
