@@ -99,12 +99,24 @@ class HeadlessClient:
 
 
 @pytest.fixture(scope="module")
-def tab(tmp_path_factory):
-    """A tab whose session holds the patient case up to the resection (141 mm^3); every
-    notification, file download and session event of the tab is recorded."""
+def ui(tmp_path_factory):
+    """The planner UI on a fresh data folder: (manager, server)."""
     store = Store(tmp_path_factory.mktemp("data"))
     manager = SessionManager(store)
     server = start_ui(manager, "127.0.0.1", 0)
+    try:
+        yield manager, server
+    finally:
+        server.stop()
+        manager.close()
+        store.close()
+
+
+@pytest.fixture(scope="module")
+def tab(ui):
+    """A tab whose session holds the patient case up to the resection (141 mm^3); every
+    notification, file download and session event of the tab is recorded."""
+    _, server = ui
     client = HeadlessClient(server.get_port())
     try:
         view = wait_for(lambda: next(iter(server.tabs.values()), None), "the tab", 30)
@@ -126,9 +138,6 @@ def tab(tmp_path_factory):
         yield view, client, notes, files, events
     finally:
         client.close()
-        server.stop()
-        manager.close()
-        store.close()
 
 
 def idle(view) -> None:
@@ -379,6 +388,43 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert [s["step"] for s in view.session.state()["steps"]] == steps
     assert "postop" not in view.drawn and not view.panel.progress.visible
     assert not view.panel.build_postop.disabled  # it can be tried again
+
+
+def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
+    """A reload (a new tab, a new session) or a restart left the plan unreachable from the UI.
+    The panel shows each plan's code; pasted into another tab, that tab shows the plan, with
+    every step drawn, and runs its next steps there. A wrong code changes nothing."""
+    view, _, _, _, _ = tab
+    _, server = ui
+    assert view.plan_code.startswith(view.session_id + ".")
+    assert view.plan_code in view.panel.plan_code.content
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        other = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        notes = []
+        other.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+        wait_for(lambda: "preop" in other.drawn, "the new tab's own pre-op model")
+        own = other.session_id
+        for bad, words in ((view.plan_code[:-3], "no saved plan"), ("nonsense", "a dot")):
+            client.set(other.panel.resume_code, bad)
+            wait_for(lambda bad=bad: other.panel.resume_code.value == bad, "the typed code")
+            client.click(other.panel.resume)
+            wait_for(lambda: len(notes) > 0, "the refusal")
+            title, body = notes.pop()
+            assert title == "Cannot open the plan" and words in body, body
+            assert other.session_id == own and list(other.drawn) == ["preop"]
+        client.set(other.panel.resume_code, view.plan_code)
+        wait_for(lambda: other.panel.resume_code.value == view.plan_code, "the typed code")
+        client.click(other.panel.resume)
+        wait_for(lambda: "resection" in other.drawn, "the plan drawn in the new tab")
+        idle(other)
+        assert other.session_id == view.session_id and other.plan_code == view.plan_code
+        assert list(other.drawn) == list(view.drawn)
+        assert other.panel.element_volume.value == "141"
+        assert view.session_id in other.panel.status.content and not notes
+    finally:
+        client.close()
 
 
 def test_readable_error_of_failed_jobs():

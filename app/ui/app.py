@@ -81,6 +81,12 @@ def _no_progress(fraction: float, message: str = "", frame: dict | None = None) 
     """Progress sink of a preview (previews are short and not jobs)."""
 
 
+def plan_code(session_id: str, token: str) -> str:
+    """The code a surgeon keeps to come back to a plan (:meth:`TabView._resume`): the session
+    id and its token, joined by a dot (neither contains one)."""
+    return f"{session_id}.{token}"
+
+
 class TabView:
     """The scene, the panel and the session of one browser tab."""
 
@@ -97,6 +103,8 @@ class TabView:
         self.panel: Panel = build_panel(client.gui, GROUPS)
         self.session_id, token = manager.create()
         self.session: Session = manager.get(self.session_id, token)
+        self.plan_code = plan_code(self.session_id, token)
+        """What brings a tab back to this session (:meth:`_resume`): its id and token."""
         self.drawn: dict[str, dict] = {}
         """Recorded inputs of each done plan step whose value is drawn, by step name."""
         self.points: list[np.ndarray] = []
@@ -121,8 +129,16 @@ class TabView:
         self._unsubscribe = self.session.subscribe(self._on_event)
         self._draw_context()
         self._bind()
-        self.panel.status.content = f"**glossplan** · session `{self.session_id}` · lengths in mm"
+        self._show_session()
         self.act("start", self._start)
+
+    def _show_session(self) -> None:
+        self.panel.status.content = f"**glossplan** · session `{self.session_id}` · lengths in mm"
+        self.panel.plan_code.content = (
+            f"This plan's code: `{self.plan_code}`. It is saved as each step completes; after a "
+            "reload of the page or a restart of the planner, paste the code below to come "
+            "back to it. Keep it to yourself: it opens the plan."
+        )
 
     # running things
 
@@ -882,6 +898,11 @@ class TabView:
         def _(event) -> None:
             self.act("save the plan", lambda: self._save_plan(event.client))
 
+        @p.resume.on_click
+        def _(_event) -> None:
+            code = str(p.resume_code.value)
+            self.act("open the plan", lambda: self._resume(code))
+
         @p.load_plan.on_upload
         def _(_event) -> None:
             upload = p.load_plan.value
@@ -973,6 +994,41 @@ class TabView:
         if job is None:
             raise ValueError("no step is running")
         self.session.cancel(job["job_id"])
+
+    def _resume(self, code: str) -> None:
+        """Show the plan (session) that ``code`` (:func:`plan_code`) names instead of this
+        tab's: the tab leaves its own session as it is (saved, reachable by its code) and
+        draws the other's steps; a running step of the other plan streams on here."""
+        session_id, sep, token = code.strip().partition(".")
+        if not sep or not session_id or not token:
+            raise ValueError(
+                "a plan code is the session id, a dot and its key, as this panel showed it"
+            )
+        if session_id == self.session_id:
+            raise ValueError("this tab shows that plan already")
+        try:
+            session = self.manager.get(session_id, token)
+        except SessionError:
+            raise ValueError(
+                "no saved plan has this code: check that it was copied whole"
+            ) from None
+        self._unsubscribe()
+        for name in reversed(list(self.drawn)):
+            DRAWERS[name].clear(self, self.drawn.pop(name))
+        self.points, self.halfway_offsets = [], None
+        self.selection = self.volume = None
+        self.draft_error = None
+        self.session, self.session_id, self.plan_code = session, session_id, code.strip()
+        self._state = None
+        self._unsubscribe = session.subscribe(self._on_event)
+        self._show_session()
+        self.panel.resume_code.value = ""
+        self.sync_plan()
+        job = self.state()["active_job"]
+        if job is not None:
+            self._show_job(job)
+        if not self.done() and not self.state()["busy"]:
+            self._start()  # a plan with no step yet (left before its pre-op model was made)
 
     def _save_plan(self, client: viser.ClientHandle) -> None:
         data = json.dumps(self.session.plan(), indent=2).encode()

@@ -86,6 +86,9 @@ class Panel:
     outcome_info: viser.GuiMarkdownHandle
     save_plan: viser.GuiButtonHandle
     load_plan: viser.GuiUploadButtonHandle
+    plan_code: viser.GuiMarkdownHandle
+    resume_code: viser.GuiTextHandle
+    resume: viser.GuiButtonHandle
     download_meshes: viser.GuiButtonHandle
     download_report: viser.GuiButtonHandle
 
@@ -108,6 +111,13 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
     sliders = volume_sliders()
     gui.configure_theme(control_layout="floating", control_width="medium", dark_mode=False)
     status = gui.add_markdown("**glossplan**: connecting to a new session…")
+
+    with gui.add_folder("Come back to a plan", expand_by_default=False):
+        plan_code = gui.add_markdown("")
+        resume_code = gui.add_text(
+            "Plan code", "", hint="the code this panel showed for a plan, e.g. before a reload"
+        )
+        resume = gui.add_button("Open the plan", icon=viser.Icon.FOLDER_OPEN)
 
     with gui.add_folder("View"):
         show_tongue = gui.add_checkbox("Tongue surface", True)
@@ -235,6 +245,9 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         outcome_info=outcome_info,
         save_plan=save_plan,
         load_plan=load_plan,
+        plan_code=plan_code,
+        resume_code=resume_code,
+        resume=resume,
         download_meshes=download_meshes,
         download_report=download_report,
     )
