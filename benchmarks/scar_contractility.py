@@ -5,10 +5,12 @@ non-contractile one (no muscle entries and no activation stiffening in scar elem
 Runs the patient case (``cases/patient_t1_right.json``) through the post-op model and the
 inverse simulation of the chosen maneuvers on the pre-op model, then drives the post-op
 model without fibrosis and with ``--extent`` mm x ``--factor`` fibrosis, both ways. Prints
-the travelled distance per maneuver and model, mm.
+the travelled distance per maneuver and model, mm. ``--muscle HG_R=0.1`` (repeatable) adds
+a one-muscle pattern beside the maneuvers; ``--gravity off`` runs rest and maneuvers without
+gravity (every variant then rests in the same shape, the post-op mesh's), ``both`` both ways.
 
     python benchmarks/scar_contractility.py [--element-volume 16] [--extent 14] [--factor 24]
-        [--maneuvers forward,down,left,right]
+        [--maneuvers forward,down,left,right] [--muscle HG_R=0.1 ...] [--gravity on|off|both]
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ def main() -> None:
     p.add_argument("--extent", type=float, default=14.0, help="fibrosis extent, mm")
     p.add_argument("--factor", type=float, default=24.0, help="fibrosis stiffness factor")
     p.add_argument("--maneuvers", default="forward,down,left,right")
+    p.add_argument("--muscle", action="append", default=[], help="NAME=EXCITATION pattern")
+    p.add_argument("--gravity", choices=("on", "off", "both"), default="on")
     args = p.parse_args()
     start = time.perf_counter()
     wanted = args.maneuvers.split(",")
@@ -57,7 +61,10 @@ def main() -> None:
             ]
             step["inputs"]["fibrosis_variants"] = []
     evaluation = evaluate_case(case, args.element_volume)
-    patterns = evaluation.values["maneuvers"].patterns
+    patterns = list(evaluation.values["maneuvers"].patterns)
+    for item in args.muscle:
+        name, value = item.split("=")
+        patterns.append(replace(patterns[0], maneuver=item, excitations={name: float(value)}))
     postop = evaluation.values["postop"]
     variant = FibrosisVariant(args.extent * 1e-3, args.factor)
     scarred = with_fibrosis(postop, variant)
@@ -70,12 +77,17 @@ def main() -> None:
             scale,
         ),
     }
-    travel: dict[str, dict[str, float]] = {p.maneuver: {} for p in patterns}
-    for name, (tongue, s) in models.items():
-        rest = rest_tip(tongue, s)
-        for pattern in patterns:
-            t, _ = tip_travel(tongue, pattern, name, s, rest)
-            travel[pattern.maneuver][name] = float(t.distance / 1e-3)
+    runs = {"on": (True,), "off": (False,), "both": (True, False)}[args.gravity]
+    travel = {g: {p.maneuver: {} for p in patterns} for g in runs}
+    rest_tips = {g: {} for g in runs}
+    for gravity in runs:
+        for name, (tongue, s) in models.items():
+            rest = rest_tip(tongue, s, gravity)
+            rest_tips[gravity][name] = (rest[0] / 1e-3).round(3).tolist()
+            for pattern in patterns:
+                t, _ = tip_travel(tongue, pattern, name, s, rest, gravity=gravity)
+                travel[gravity][pattern.maneuver][name] = float(t.distance / 1e-3)
+    label = {True: "with_gravity", False: "without_gravity"}
     print(
         json.dumps(
             {
@@ -83,7 +95,8 @@ def main() -> None:
                 "element_volume_mm3": args.element_volume,
                 "scar_elements": int(scarred.fibrosis.sum()),
                 "scar_muscle_entries": int(scarred.fibrosis[postop.tongue.fibres.element].sum()),
-                "travelled_distance_mm": travel,
+                "travelled_distance_mm": {label[g]: v for g, v in travel.items()},
+                "rest_tip_mm": {label[g]: v for g, v in rest_tips.items()},
                 "seconds": time.perf_counter() - start,
             },
             indent=2,

@@ -240,17 +240,19 @@ def equilibrium(
     excitation: np.ndarray,
     fibrosis_scale: np.ndarray | None = None,
     start: np.ndarray | None = None,
+    gravity: bool = True,
 ):
-    """Quasi-static equilibrium under gravity of ``tongue`` at bundle excitations (B,), with
-    the elements' stiffness also multiplied by ``fibrosis_scale`` (E,) if given. ``start``
-    (N, 3) m: initial positions. Returns a :class:`sim.fem.static.StaticResult`; raises
-    :class:`sim.muscles.model.MuscleSolveError` when none is found."""
+    """Quasi-static equilibrium under gravity (unless ``gravity`` is False) of ``tongue`` at
+    bundle excitations (B,), with the elements' stiffness also multiplied by
+    ``fibrosis_scale`` (E,) if given. ``start`` (N, 3) m: initial positions. Returns a
+    :class:`sim.fem.static.StaticResult`; raises :class:`sim.muscles.model.MuscleSolveError`
+    when none is found."""
     from sim.fem.loads import Loads
     from sim.fem.static import StaticSolveError, solve_static
     from sim.muscles.model import MuscleSolveError, fe_model
 
     u = np.asarray(excitation, dtype=float)
-    fe = fe_model(tongue, u, gravity=True)
+    fe = fe_model(tongue, u, gravity=gravity)
     if fibrosis_scale is not None:
         fe = fe.with_stiffness_scale(fe.scale * np.asarray(fibrosis_scale, dtype=float))
     terms = (tongue.strings.with_excitation(u),) if u[tongue.strings.strings.bundle].any() else ()
@@ -264,8 +266,14 @@ def equilibrium(
         ) from exc
 
 
-def rest_tip(tongue: TongueModel, fibrosis_scale: np.ndarray | None = None):
-    """(tip (3,) m, positions (N, 3) m) of the model at rest under gravity."""
+def rest_tip(tongue: TongueModel, fibrosis_scale: np.ndarray | None = None, gravity: bool = True):
+    """(tip (3,) m, positions (N, 3) m) of the model at rest under gravity; without it
+    (``gravity=False``) the mesh's own shape, the stress-free state with no load and no
+    muscle active (not solved for: with no load to scale the tolerance by, Newton would
+    chase the round-off of the residual, 1e-12 N at 16 mm^3 with fibrosis)."""
+    if not gravity:
+        x = np.array(tongue.mesh.nodes, dtype=float)
+        return tongue.tip_position(x), x
     res = equilibrium(tongue, np.zeros(len(tongue.bundle_names)), fibrosis_scale)
     return tongue.tip_position(res.x), res.x
 
@@ -366,29 +374,31 @@ def tip_travel(
     fibrosis_scale: np.ndarray | None = None,
     rest: tuple[np.ndarray, np.ndarray] | None = None,
     start: np.ndarray | None = None,
+    gravity: bool = True,
 ) -> tuple[TipTravel, np.ndarray]:
     """The tip's travelled distance on ``tongue`` (with ``fibrosis_scale`` (E,), if any)
     under the pattern's excitations, and the equilibrium positions (N, 3) m. ``rest``: the
     variant's (rest tip, rest positions) if already known (:func:`rest_tip`). The forward
     solve starts from ``start`` (a guess near the solution, e.g. a similar variant's
-    equilibrium) and, should that fail, from the rest positions."""
-    tip0, x0 = rest if rest is not None else rest_tip(tongue, fibrosis_scale)
+    equilibrium) and, should that fail, from the rest positions. ``gravity=False``: rest and
+    maneuver without gravity (``rest`` then the rest without it)."""
+    tip0, x0 = rest if rest is not None else rest_tip(tongue, fibrosis_scale, gravity)
     u = tongue.excitation_vector(pattern.excitations)
-    res = _solve_from(tongue, u, fibrosis_scale, start, x0)
+    res = _solve_from(tongue, u, fibrosis_scale, start, x0, gravity)
     tip = tongue.tip_position(res.x)
     return TipTravel.of(pattern, variant, tip0, tip, res.iterations), res.x
 
 
-def _solve_from(tongue, u, fibrosis_scale, guess, fallback):
+def _solve_from(tongue, u, fibrosis_scale, guess, fallback, gravity=True):
     """Equilibrium from ``guess`` if given and it converges, else from ``fallback``."""
     from sim.muscles.model import MuscleSolveError
 
     if guess is not None:
         try:
-            return equilibrium(tongue, u, fibrosis_scale, start=guess)
+            return equilibrium(tongue, u, fibrosis_scale, start=guess, gravity=gravity)
         except MuscleSolveError:
             pass
-    return equilibrium(tongue, u, fibrosis_scale, start=fallback)
+    return equilibrium(tongue, u, fibrosis_scale, start=fallback, gravity=gravity)
 
 
 def transferred_positions(

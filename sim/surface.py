@@ -18,13 +18,30 @@ class SurfaceError(ValueError):
     """A surface is unusable (not watertight, inconsistently oriented, self-intersecting)."""
 
 
+def split_quads(nodes: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """Triangles (2Q, 3) of quads (Q, 4) (corner order kept), each quad cut along its shorter
+    diagonal. The choice depends only on the quad's shape, so mirror-image quads are cut
+    alike and a mirror-symmetric mesh gives a mirror-symmetric triangulation (a fixed corner
+    rule, always 0-2, is not mirror-invariant: it made the built-in tongue's left and right
+    surfaces differ by up to 3.2 mm, and its left side lost a node to a folded pair of quads
+    that the right side kept)."""
+    q = np.asarray(quads)
+    x = np.asarray(nodes, dtype=float)
+    d02 = np.linalg.norm(x[q[:, 0]] - x[q[:, 2]], axis=1)
+    d13 = np.linalg.norm(x[q[:, 1]] - x[q[:, 3]], axis=1)
+    cut13 = d13 < d02
+    first = np.where(cut13[:, None], q[:, [0, 1, 3]], q[:, [0, 1, 2]])
+    second = np.where(cut13[:, None], q[:, [1, 2, 3]], q[:, [0, 2, 3]])
+    return np.concatenate([first, second])
+
+
 def boundary_shell(mesh: HexMesh) -> trimesh.Trimesh:
-    """The largest closed shell of a hex mesh's boundary quads, split into triangles.
+    """The largest closed shell of a hex mesh's boundary quads, split into triangles
+    (:func:`split_quads`).
 
     Duplicate vertices are merged first; stray degenerate fragments are dropped.
     """
-    q = mesh.boundary_quads()
-    tri = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    tri = split_quads(mesh.nodes, mesh.boundary_quads())
     used = np.unique(tri)
     shell = trimesh.Trimesh(mesh.nodes[used], np.searchsorted(used, tri), process=True)
     pieces = [p for p in shell.split(only_watertight=True) if abs(p.volume) > 0]
@@ -84,7 +101,12 @@ def check_closed_surface(surface: trimesh.Trimesh) -> None:
 
 def tongue_surface(mesh: HexMesh, iterations: int = 2) -> trimesh.Trimesh:
     """The smooth, watertight, outward-oriented tongue surface of a hex mesh (about 12k
-    triangles for the Buchaillard mesh with the default two subdivision levels)."""
-    surface = volume_preserving_loop(boundary_shell(mesh), iterations=iterations)
+    triangles for the Buchaillard mesh with the default two subdivision levels), enclosing
+    the hex mesh's volume (the triangulated shell's differs: by +0.42 % for the Buchaillard
+    mesh, its quads being cut along their shorter diagonals)."""
+    volume = float(mesh.element_volumes().sum())
+    surface = volume_preserving_loop(
+        boundary_shell(mesh), iterations=iterations, target_volume=volume
+    )
     check_closed_surface(surface)
     return surface

@@ -62,15 +62,17 @@ def test_styloglossus_elevates_the_reference_tip():
     assert d[0] > 10 and d[2] > 1, d
 
 
-@pytest.mark.parametrize("group", ["HG", "GGP", "TRANS"])
+@pytest.mark.parametrize("group", ["HG", "GGP", "TRANS", "STY"])
 def test_left_and_right_are_mirror_images(model, group):
     left = tip_shift(model, {f"{group}_L": 0.3})
     right = tip_shift(model, {f"{group}_R": 0.3})
     mirrored = right * [1, -1, 1]
     scale = np.linalg.norm(left)
     assert scale > 0.5
-    # the reference mesh and the voxel grid are symmetric up to small mesh differences
-    np.testing.assert_allclose(left, mirrored, atol=0.06 * scale)
+    # the reference mesh is symmetric to 4 µm, the voxel mesh exactly (its surface is made
+    # symmetric), so the two solves agree to the solver's tolerance (about 1e-5 of the
+    # motion; it was 6 % for the voxel model's STY before)
+    np.testing.assert_allclose(left, mirrored, atol=1e-4 * scale)
     if abs(left[1]) > 0.2 * scale:
         assert np.sign(left[1]) == -np.sign(right[1])
 

@@ -63,9 +63,15 @@ def test_fixed_nodes_on_jaw_and_hyoid_and_mirror_symmetric(meshes):
         for fixed, targets in ((vm.jaw_nodes, att.jaw), (vm.hyoid_nodes, att.hyoid)):
             d, _ = cKDTree(targets).query(nodes[fixed])
             assert d.max() <= 1.8 * vm.spacing
+        # the fixed nodes, the nodes and the elements are their own mirror images
         mirrored = nodes[vm.mesh.fixed] * [1, -1, 1]
         d, _ = cKDTree(nodes[vm.mesh.fixed]).query(mirrored)
-        assert d.max() <= vm.spacing * (1 + 1e-9)
+        assert d.max() < 1e-12
+        d, _ = cKDTree(nodes).query(nodes * [1, -1, 1])
+        assert d.max() < 1e-12
+        centroids = vm.mesh.centroids()
+        d, _ = cKDTree(centroids).query(centroids * [1, -1, 1])
+        assert d.max() < 1e-12
 
 
 def test_tip_is_the_most_anterior_region(meshes):
