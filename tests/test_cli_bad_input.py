@@ -171,3 +171,45 @@ def test_a_group_and_its_bundle_show_what_the_model_takes(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["excitations"] == {"GGP": 0.5, "GGP_L": 0.7}  # as given
     assert out["bundle_excitations"] == {"GGP_L": 1.0, "GGP_R": 0.5}  # summed, capped at 1
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--gravity-only"],
+        ["inverse", "--target-mm", "60,0,100"],
+        ["mesh"],
+        ["study", "reference-comparison", "--out", "unused"],
+        ["evaluate", PATIENT, "--out", "unused", "--quiet"],
+    ],
+)
+@pytest.mark.parametrize("value", ["30000", "inf", "0.5", "nan"])
+def test_element_volume_outside_the_planners_range_is_refused(capsys, tmp_path, argv, value):
+    """The built-in tongue at 30,000 mm^3 was 4 elements that 'converged' with a 0.23 mm sag;
+    inf was refused as 'not positive', in m^3. Every command takes the UI's 1-1000 mm^3."""
+    flag = "--element-volume"
+    args = [a.replace("unused", str(tmp_path / "out")) for a in argv] + [flag, value]
+    refused(capsys, args, "must be between 1 and 1000 mm^3")
+    assert not (tmp_path / "out").exists()
+
+
+def test_element_size_study_refuses_a_size_outside_the_range(capsys, tmp_path):
+    argv = ["study", "element-size", "--element-volumes", "16", "5000", "--out", str(tmp_path)]
+    refused(capsys, argv, "--element-volumes must be between 1 and 1000 mm^3")
+
+
+def test_mesh_of_a_given_surface_takes_any_positive_element_volume(capsys, tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(400, 300, 300))  # mm: a large object, large elements
+    box.export(tmp_path / "box.stl")
+    argv = ["mesh", "--surface", str(tmp_path / "box.stl"), "--element-volume", "5000", "--json"]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["element_count"] > 1000
+    refused(capsys, [*argv[:3], "--element-volume", "inf"], "positive number")
+
+
+def test_inverse_refuses_a_target_outside_the_head(capsys):
+    """A target 1e200 mm away printed "residual_mm": Infinity, which is not JSON."""
+    refused(capsys, ["inverse", "--target-mm", "1e200,0,0", "--json"], "outside the head")
+    refused(capsys, ["inverse", "--target-mm", "60,0,-700", "--json"], "within ±500 mm")

@@ -4,11 +4,11 @@ results.csv and the meshes (STL, mm) into DIR (:mod:`app.evaluate`)."""
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 from app.commands.outputs import add_overwrite, output_folder
+from app.commands.values import element_volume_mm3
 
 WRITES = ("report.html", "results.json", "results.csv", "meshes/*")  # main file first
 """What ``evaluate`` writes into ``--out`` (:func:`app.evaluate.write_outputs`)."""
@@ -67,12 +67,8 @@ class TerminalProgress:
 def run(args) -> int:
     from app.evaluate import evaluate_case, load_case, planned_steps, warnings_of, write_outputs
 
-    if args.element_volume is not None and not (
-        math.isfinite(args.element_volume) and args.element_volume > 0
-    ):
-        raise ValueError(
-            f"--element-volume must be a positive number, got {args.element_volume} mm^3"
-        )
+    if args.element_volume is not None:
+        element_volume_mm3(args.element_volume)
     case = load_case(args.case)
     planned_steps(case, args.element_volume)  # a bad case makes no folder
     output_folder(args.out, WRITES, args.overwrite)  # fails now, not after the evaluation

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+from app.commands.values import element_volume_mm3
+
 MM = 1e-3  # m per mm
 MM3 = 1e-9  # m^3 per mm^3
 
@@ -38,6 +40,11 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+MAX_TARGET_MM = 500.0
+"""mm: the largest target coordinate taken (far beyond any reach: the tongue spans about
+0-120 mm in its frame; a target 1e200 mm away overflowed the objective to inf)."""
+
+
 def parse_target_mm(text: str):
     """(3,) target in m from ``"X,Y,Z"`` in mm."""
     import numpy as np
@@ -49,6 +56,12 @@ def parse_target_mm(text: str):
         raise ValueError(f"--target-mm must be three numbers X,Y,Z in mm, got {text!r}") from None
     if len(values) != 3 or not all(np.isfinite(values)):
         raise ValueError(f"--target-mm must be three finite numbers X,Y,Z in mm, got {text!r}")
+    if max(abs(v) for v in values) > MAX_TARGET_MM:
+        raise ValueError(
+            f"--target-mm {text!r} lies outside the head: each coordinate must be within "
+            f"±{MAX_TARGET_MM:g} mm of the model's origin (the tongue spans about 0-120 mm; "
+            "the target is in mm)"
+        )
     return np.array(values) * MM
 
 
@@ -69,8 +82,7 @@ def run(args) -> int:
 
     target = parse_target_mm(args.target_mm)
     muscles = parse_muscles(args.muscles)
-    if not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    element_volume_mm3(args.element_volume)
     model = voxel_model(args.element_volume * MM3)
     result = tongue_inverse(model, target[None], muscles=muscles, gravity=not args.no_gravity)
     summary = {

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import time
+
+from app.commands.values import element_volume_mm3
 
 MM3 = 1e-9  # m^3 per mm^3
 
@@ -58,8 +61,12 @@ def run(args) -> int:
     from sim.tongue import preop_surface, reference_attachments
     from sim.voxel import voxelize
 
-    if not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    if args.surface is None:
+        element_volume_mm3(args.element_volume)
+    elif not (math.isfinite(args.element_volume) and args.element_volume > 0):
+        raise ValueError(
+            f"--element-volume must be a positive number, got {args.element_volume:g} mm^3"
+        )
     start = time.perf_counter()
     surface = preop_surface() if args.surface is None else load_surface_mm(args.surface)
     vm = voxelize(

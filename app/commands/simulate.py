@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from app.commands.outputs import output_file
+from app.commands.values import element_volume_mm3
 
 MAX_BULK_MODULUS = 1e10
 """Largest ``--bulk-modulus``, Pa: 10^7 times the tongue's shear coefficient C10 = 1037 Pa
@@ -134,8 +135,8 @@ def check_arguments(args) -> None:
     if args.trajectory is not None and not args.trajectory.endswith((".csv", ".json")):
         raise ValueError(f"--trajectory must end in .csv or .json, got {args.trajectory!r}")
     parse_muscles(args.muscle)
-    if args.model == "voxel" and not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
+    if args.model == "voxel":
+        element_volume_mm3(args.element_volume)
     if args.bulk_modulus is not None and not (0 < args.bulk_modulus <= MAX_BULK_MODULUS):
         raise ValueError(
             f"--bulk-modulus must be in (0, {MAX_BULK_MODULUS:g}] Pa, got {args.bulk_modulus} Pa"

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 from app.commands.outputs import add_overwrite, output_folder
+from app.commands.values import element_volume_mm3
 
 
 def _add_out(p) -> None:
@@ -58,9 +59,9 @@ def _add_element_size(p) -> None:
 def _run_element_size(args) -> int:
     from sim.studies.element_size import element_size_study, write_csv, write_png
 
-    volumes = [float(v) for v in args.element_volumes]
-    if not volumes or any(not v > 0 for v in volumes):
-        raise ValueError(f"--element-volumes must be positive, got {args.element_volumes}")
+    volumes = [element_volume_mm3(v, "--element-volumes") for v in args.element_volumes]
+    if not volumes:
+        raise ValueError("--element-volumes is empty: name at least one element volume (mm^3)")
     groups = _groups(args.groups)
     out = output_folder(args.out, ELEMENT_SIZE_WRITES, args.overwrite)
     log = None if args.json else (lambda msg: print(f"  solving {msg}", flush=True))
@@ -103,9 +104,7 @@ def _add_element_volume(p) -> None:
 
 def _element_volume(args) -> float:
     """``--element-volume`` in m^3, checked."""
-    if not args.element_volume > 0:
-        raise ValueError(f"--element-volume must be positive, got {args.element_volume} mm^3")
-    return args.element_volume * 1e-9
+    return element_volume_mm3(args.element_volume) * 1e-9
 
 
 def _add_reference_comparison(p) -> None:

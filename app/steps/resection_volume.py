@@ -28,7 +28,9 @@ INPUT_SCHEMA = {
     "type": "object",
     "properties": {
         "apex_depth_mm": _length_mm(
-            "apex_depth", "depth of the apex Pc below the area centre along its normal, mm"
+            "apex_depth",
+            "depth of the apex Pc along the area's normal, mm, below the area's deepest point "
+            "(its centre, or lower where the area curves away from its normal)",
         ),
         "halfway_scale": {
             "type": "number",
@@ -40,8 +42,8 @@ INPUT_SCHEMA = {
         },
         "halfway_depth_mm": _length_mm(
             "halfway_depth",
-            "depth of the halfway ring's plane below the area centre, mm (at least 0.5 mm "
-            "less than the apex depth)",
+            "depth of the halfway ring's plane below the area's deepest point, as the apex "
+            "depth, mm (at least 0.5 mm less than the apex depth)",
         ),
         "lift_mm": _length_mm(
             "lift", "lift of the volume's top above the surface so that its walls cut cleanly, mm"
