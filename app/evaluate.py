@@ -225,7 +225,8 @@ def results_of(
     return {
         "case": name,
         "software_version": __version__,
-        "element_volume_mm3": float(preop.voxel.element_volume / MM3),
+        # (141 mm^3 comes back from m^3 as 141.00000000000014)
+        "element_volume_mm3": float(f"{preop.voxel.element_volume / MM3:.12g}"),
         "plan": [{"step": s, "inputs": i} for s, i in steps],
         "warnings": warnings_of(values),
         "stages": {k: float(v) for k, v in stages.items()},

@@ -11,6 +11,7 @@ import base64
 import csv
 import html
 import io
+import json
 from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
@@ -210,7 +211,7 @@ def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
             if isinstance(value, float):
                 value = f"{value:.3f}"
             checks.append([section, key, value])
-    plan_json = html.escape(str(results.get("plan", {})))
+    plan_rows = _plan_rows(results.get("plan", []))
     figures = "".join(
         f"<figure>{_img(png, cap)}<figcaption>{html.escape(cap)}</figcaption></figure>"
         for cap, png in images.items()
@@ -238,9 +239,33 @@ method after Voskuilen et al. 2019.</p>
 <h2>Time per stage (s)</h2>
 {_table(stage_rows, ["stage", "seconds"])}
 <h2>Plan parameters</h2>
-<pre>{plan_json}</pre>
+{_table(plan_rows, ["step", "input", "value"])}
 </body></html>
 """
+
+
+def _plan_rows(plan) -> list[list[str]]:
+    """One row per recorded input of each step of the plan (``results["plan"]``: a list of
+    ``{step, inputs}``): its name and its value as compact JSON, numbers to 4 significant
+    digits, long values cut at 300 characters."""
+    rows = []
+    for record in plan if isinstance(plan, list) else []:
+        for key, value in (record.get("inputs") or {}).items():
+            text = json.dumps(_rounded(value), ensure_ascii=False)
+            if len(text) > 300:
+                text = text[:299] + "…"
+            rows.append([str(record.get("step", "")), str(key), text])
+    return rows
+
+
+def _rounded(value):
+    if isinstance(value, float):
+        return float(f"{value:.4g}")
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return value
 
 
 def findings_html(findings: list[Mapping]) -> str:

@@ -99,3 +99,20 @@ def test_charts_can_be_drawn_from_several_threads_at_once():
         pngs = list(pool.map(lambda _: travel_chart_png(maneuvers), range(8)))
     assert all(p[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     assert len({len(p) for p in pngs}) == 1  # identical drawings
+
+
+def test_plan_parameters_are_a_table_of_each_steps_inputs():
+    """The report listed the plan as a Python dict dump ({'step': 'preop', ... None, True})."""
+    results = _results()
+    results["plan"] = [
+        {"step": "preop", "inputs": {"element_volume_mm3": 141.0}},
+        {"step": "delineation", "inputs": {"points_mm": [[88.42491, 18.591, 103.6884]] * 40}},
+        {"step": "suture", "inputs": {"force_n": 0.3, "unload_gravity": True, "x": None}},
+    ]
+    page = render_html(results, {})
+    plan = page[page.index("<h2>Plan parameters</h2>") :]
+    assert "<td>preop</td><td>element_volume_mm3</td><td>141.0</td>" in plan
+    assert "<td>suture</td><td>unload_gravity</td><td>true</td>" in plan
+    assert "<td>suture</td><td>x</td><td>null</td>" in plan
+    assert "[[88.42, 18.59, 103.7]" in plan and "…" in plan  # rounded, cut
+    assert "True" not in plan and "None" not in plan and "{&#x27;" not in plan
