@@ -325,6 +325,27 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert not notes, notes
 
 
+def test_run_maneuvers_adds_the_planned_fibrosis_to_the_papers_variants(tab, monkeypatch):
+    """The fibrosis the surgeon built the post-op model with (20 mm x 24) never entered the
+    outcome: "Run maneuvers" ran the paper's six variants only. It runs it after them now,
+    unless it is one of them or has no scar."""
+    from app.steps.maneuvers import PAPER_VARIANTS, check
+
+    view = tab[0]
+    postop = {"fibrosis_extent_mm": 20.0, "fibrosis_factor": 24.0, "element_volume_mm3": 141.0}
+    monkeypatch.setattr(view, "maneuver_inputs", {})
+    monkeypatch.setattr(view, "state", lambda: {"steps": [{"step": "postop", "inputs": postop}]})
+    inputs = view.planned_maneuver_inputs()
+    assert inputs["fibrosis_variants"] == [*PAPER_VARIANTS, {"extent_mm": 20.0, "factor": 24.0}]
+    check(view.specs["maneuvers"].normalize(inputs))  # the step takes them (7 variants)
+    for extent, factor in ((14, 12), (0.0, 24.0), (20.0, 1.0)):
+        postop.update(fibrosis_extent_mm=extent, fibrosis_factor=factor)
+        assert view.planned_maneuver_inputs() == {}
+    monkeypatch.setattr(view, "maneuver_inputs", MANEUVERS)
+    postop.update(fibrosis_extent_mm=20.0, fibrosis_factor=24.0)
+    assert view.planned_maneuver_inputs() == MANEUVERS  # variants given: as given
+
+
 def test_save_and_downloads(tab):
     view, client, notes, files, _ = tab
     p = view.panel

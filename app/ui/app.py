@@ -32,6 +32,7 @@ import numpy as np
 import viser
 
 from app.session import Session, SessionError, SessionManager
+from app.steps.maneuvers import PAPER_VARIANTS
 from app.steps.maneuvers import warnings_of as maneuver_warnings
 from app.steps.suture import warnings_of as suture_warnings
 from app.ui import scene as draw
@@ -117,7 +118,8 @@ class TabView:
         self.draft_error: str | None = None
         self.maneuver_inputs: dict = {}
         """Inputs of the ``maneuvers`` step that "Run maneuvers" records ({}: the paper's six
-        maneuvers on the post-op model and six fibrosis variants)."""
+        maneuvers on the post-op model and six fibrosis variants, and the planned post-op
+        model's fibrosis where it is none of them: :meth:`planned_maneuver_inputs`)."""
         self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
         self._frame_faces: np.ndarray | None = None
@@ -741,6 +743,9 @@ class TabView:
         warnings = maneuver_warnings(result)
         p.table.content = "\n\n".join(
             [
+                "*postop*: the post-op model without fibrosis; *7mm_x6*: with fibrosis 7 mm "
+                "around the wound, 6 times as stiff (the paper's six variants, and the planned "
+                "one where it is another).",
                 travel_table(distances),
                 travel_table(result.reach_mm(), "Reach along the maneuver's direction, mm"),
                 *(f"**Check:** {w}." for w in warnings),
@@ -883,7 +888,9 @@ class TabView:
         def _(_event) -> None:
             self.act(
                 "run the maneuvers",
-                lambda: self.session.run_step("maneuvers", self.maneuver_inputs, wait=False),
+                lambda: self.session.run_step(
+                    "maneuvers", self.planned_maneuver_inputs(), wait=False
+                ),
             )
 
         @p.undo_step.on_click
@@ -945,6 +952,24 @@ class TabView:
         """The suture step's inputs from the panel (the pull force, N); the other inputs
         take the step's defaults."""
         return {"force_n": float(self.panel.suture_force_n.value)}
+
+    def planned_maneuver_inputs(self) -> dict:
+        """The maneuvers step's inputs for "Run maneuvers": :attr:`maneuver_inputs`, with the
+        fibrosis of the recorded post-op model (the one the surgeon built) added after the
+        paper's six variants when it is none of them and has scar tissue (the report's
+        ``postop`` column is the post-op model without fibrosis; the paper's variants alone
+        left the planned fibrosis out of the outcome)."""
+        inputs = dict(self.maneuver_inputs)
+        postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
+        if postop is None or "fibrosis_variants" in inputs:
+            return inputs
+        planned = {
+            "extent_mm": float(postop["fibrosis_extent_mm"]),
+            "factor": float(postop["fibrosis_factor"]),
+        }
+        if planned["extent_mm"] > 0 and planned["factor"] > 1 and planned not in PAPER_VARIANTS:
+            inputs["fibrosis_variants"] = [*map(dict, PAPER_VARIANTS), planned]
+        return inputs
 
     def _build_postop(self) -> None:
         p = self.panel
