@@ -126,10 +126,17 @@ def test_warnings_name_an_open_wound_a_self_intersecting_suture_and_a_missed_tar
     from app.steps import maneuvers as maneuvers_step
     from app.steps import suture as suture_step
     from sim.maneuvers import ActivationPattern
-    from sim.suture.stream import UNLOAD_FAILED
+    from sim.suture.stream import PULL_STALLED, SETTLE_STALLED, UNLOAD_FAILED
 
-    good = SimpleNamespace(max_gap_m=0.3e-3, self_intersections=0, stalls=("pull step 2",))
-    assert suture_step.warnings_of(good) == []
+    pull = f"{PULL_STALLED}: time step to t=0.01 s: Newton made no progress"
+    good = SimpleNamespace(max_gap_m=0.3e-3, self_intersections=0, stalls=(pull,))
+    assert suture_step.warnings_of(good) == []  # the knots close what the pull left open
+    # a settling that stopped early (the patient case on a surface scaled 0.14 % smaller
+    # stopped at t = 0.19 s of 1 s, with the knots at 37 % of their force) is not silent
+    settle = f"{SETTLE_STALLED}: time step to t=0.1875 s: Newton made no progress"
+    unsettled = SimpleNamespace(max_gap_m=0.15e-3, self_intersections=0, stalls=(pull, settle))
+    (warning,) = suture_step.warnings_of(unsettled)
+    assert "did not settle" in warning and "t=0.1875 s" in warning
     bad = SimpleNamespace(
         max_gap_m=2.5e-3, self_intersections=7, stalls=(f"{UNLOAD_FAILED}: no equilibrium",)
     )

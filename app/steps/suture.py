@@ -14,7 +14,7 @@ import numpy as np
 import trimesh
 
 from app.steps.spec import Artifact, StepSpec
-from sim.suture.stream import UNLOAD_FAILED, SutureParams
+from sim.suture.stream import SETTLE_STALLED, UNLOAD_FAILED, SutureParams
 
 MM = 1e-3
 MM3 = 1e-9
@@ -163,6 +163,13 @@ def warnings_of(result) -> list[str]:
             f"the wound edges stay up to {gap:.1f} mm apart before the hole is closed: raise "
             "the pull force or make the resection volume smaller"
         )
+    settle = [s for s in result.stalls if s.startswith(SETTLE_STALLED)]
+    if settle:
+        out.append(
+            f"the sutured tongue did not settle ({settle[0]}): the knots may not have reached "
+            "their force, so the post-op shape and its predicted motion are uncertain; try "
+            "another pull force or element size"
+        )
     if any(stall.startswith(UNLOAD_FAILED) for stall in result.stalls):
         out.append(
             "the sutured tongue could not be relieved of gravity, so the post-op model counts "
@@ -189,6 +196,7 @@ def summarize(result) -> dict:
         "knot_count": int(result.knot_count),
         "pull_steps": int(result.pull_steps),
         "settle_steps": int(result.settle_steps),
+        "stalls": list(result.stalls),
         "max_target_distance_mm": float(result.max_target_distance / MM),
         "surface_triangle_count": int(len(result.faces)),
     }

@@ -264,6 +264,14 @@ def _away_from_crease(points: np.ndarray, side: np.ndarray, distance: float) -> 
     return keep
 
 
+PULL_STALLED = "pulling stopped early"
+"""How a stall of stage 1 begins (:attr:`SutureResult.stalls`): harmless by design, the knots
+close what the pull left open."""
+
+SETTLE_STALLED = "settling stopped early"
+"""How a stall of the settling begins: the knots, which tighten over its first half, may not
+have reached their force, and the tongue did not settle."""
+
 UNLOAD_FAILED = "not relieved of gravity"
 """How a stall of the relief of gravity begins (:attr:`SutureResult.stalls`): the sutured
 shape is then the settled one, and the post-op model counts gravity twice."""
@@ -277,14 +285,15 @@ def unloaded(model: FEModel, terms: tuple, x: np.ndarray, device=None) -> np.nda
     return solve_static(weightless, Loads(forces=tuple(terms)), x0=x, device=device).x
 
 
-def _converged(states, stalls: list[str]):
-    """The states of a simulation until a time step fails to converge; the failure's message
-    goes to ``stalls`` and the stage ends at the last converged state (the suture goes on
-    from there: a stage that cannot progress further is done)."""
+def _converged(states, stalls: list[str], stage: str):
+    """The states of a simulation until a time step fails to converge; the failure's message,
+    after ``stage`` (:data:`PULL_STALLED` or :data:`SETTLE_STALLED`), goes to ``stalls`` and
+    the stage ends at the last converged state (the suture goes on from there: a stage that
+    cannot progress further is done)."""
     try:
         yield from states
     except DynamicSolveError as err:
-        stalls.append(str(err))
+        stalls.append(f"{stage}: {err}")
 
 
 def _stopped(stop_event: threading.Event | None) -> bool:
@@ -384,7 +393,7 @@ def suture(
             halvings=0,  # a stalled pull ends stage 1 and the knots close the rest (retries cost)
         )
         try:
-            for state in _converged(states, stalls):
+            for state in _converged(states, stalls, PULL_STALLED):
                 x, v = state.x, state.v
                 pulled += 1
                 q, fvec = pull.point_forces(x)
@@ -436,7 +445,7 @@ def suture(
             device=device,
         )
         try:
-            for state in _converged(states, stalls):
+            for state in _converged(states, stalls, SETTLE_STALLED):
                 x, v = state.x, state.v
                 settled += 1
                 ends = np.stack([knots.a.values(x), knots.b.values(x)], axis=1)
