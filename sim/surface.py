@@ -102,11 +102,10 @@ def check_closed_surface(surface: trimesh.Trimesh) -> None:
 def tongue_surface(mesh: HexMesh, iterations: int = 2) -> trimesh.Trimesh:
     """The smooth, watertight, outward-oriented tongue surface of a hex mesh (about 12k
     triangles for the Buchaillard mesh with the default two subdivision levels), enclosing
-    the hex mesh's volume (the triangulated shell's differs: by +0.42 % for the Buchaillard
-    mesh, its quads being cut along their shorter diagonals)."""
-    volume = float(mesh.element_volumes().sum())
-    surface = volume_preserving_loop(
-        boundary_shell(mesh), iterations=iterations, target_volume=volume
-    )
+    the volume of the mesh's triangulated boundary (:func:`boundary_shell`; 102.72 cm^3 for
+    the Buchaillard mesh, 0.42 % more than its hexes' 102.29 cm^3). Scaled to the hexes'
+    volume instead, the built-in patient case's suture stalled at its first pull step and in
+    its settling (128 s instead of 30 s; README, honest comparison)."""
+    surface = volume_preserving_loop(boundary_shell(mesh), iterations=iterations)
     check_closed_surface(surface)
     return surface
