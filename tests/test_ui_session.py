@@ -411,6 +411,42 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert not view.panel.build_postop.disabled  # it can be tried again
 
 
+def test_a_busy_session_and_a_failed_load_read_as_words(tab):
+    """A second click while a step ran said "the session is busy with job 'URpN-91M4Jk_vhYl'
+    (step suture)"; a plan file that failed to load said "Replay failed"."""
+    from app.session import Conflict
+
+    view, _, notes, _, _ = tab
+    idle(view)
+    notes.clear()
+
+    def busy():
+        raise Conflict("the session is busy with job 'URpN-91M4Jk_vhYl' (step suture)", "busy")
+
+    view.act("suture", busy)
+    wait_for(lambda: notes, "the refusal", 30)
+    title, body = notes.pop()
+    assert title == "Cannot suture yet" and "still working" in body and "URpN" not in body
+    failed = {
+        "kind": "replay",
+        "step": None,
+        "status": "failed",
+        "progress": 0.0,
+        "message": "",
+        "error": "3 delineation point(s) lie more than 2 mm from the surface.",
+        "error_code": "invalid_input",
+    }
+    view.act("show the job", lambda: view._show_job(failed))
+    wait_for(lambda: notes, "the failure", 30)
+    title, body = notes.pop()
+    assert title == "Cannot load the plan"
+    assert body == (
+        "3 delineation point(s) lie more than 2 mm from the surface. The plan shown before "
+        "was kept."
+    )
+    assert "loading the plan" in view.panel.progress_label.content
+
+
 def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
     """A reload (a new tab, a new session) or a restart left the plan unreachable from the UI.
     The panel shows each plan's code; pasted into another tab, that tab shows the plan, with

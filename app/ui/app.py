@@ -82,6 +82,11 @@ def _no_progress(fraction: float, message: str = "", frame: dict | None = None) 
     """Progress sink of a preview (previews are short and not jobs)."""
 
 
+JOB_LABELS = {"replay": "loading the plan", "restore": "restoring the plan"}
+"""How the panel names a job that is not one step's (by its kind); a step's job is named by
+its step."""
+
+
 def plan_code(session_id: str, token: str) -> str:
     """The code a surgeon keeps to come back to a plan (:meth:`TabView._resume`): the session
     id and its token, joined by a dot (neither contains one)."""
@@ -152,11 +157,20 @@ class TabView:
             try:
                 fn()
             except SessionError as exc:
-                self.notify(f"Cannot {what}", exc.message)
+                if exc.code == "busy":  # a second click while the first one's step runs
+                    self.notify(f"Cannot {what} yet", self._busy_message(), error=False)
+                else:
+                    self.notify(f"Cannot {what}", exc.message)
             except ValueError as exc:
                 self.notify(f"Cannot {what}", str(exc))
 
         self.painter.post(f"action-{next(self._actions)}", task)
+
+    def _busy_message(self) -> str:
+        """What the tab's session is busy with, in words (not the job's id)."""
+        job = self.session.state()["active_job"]
+        doing = "a step" if job is None else JOB_LABELS.get(job["kind"], job["step"] or "a step")
+        return f"the planner is still working on {doing}: wait for it, or press Cancel"
 
     def notify(self, title: str, body: str, *, error: bool = True) -> None:
         self.client.add_notification(
@@ -219,7 +233,7 @@ class TabView:
     def _show_job(self, job: dict) -> None:
         p = self.panel
         status = job["status"]
-        label = job["step"] or job["kind"]
+        label = JOB_LABELS.get(job["kind"], job["step"] or job["kind"])
         if job["kind"] == "restore":
             return
         if status in ("queued", "running"):
@@ -229,7 +243,12 @@ class TabView:
         else:
             p.progress.visible = False
             p.progress_label.content = f"**{label}** · {status}"
-            if status == "failed":
+            if status == "failed" and job["kind"] == "replay":
+                self.notify(
+                    "Cannot load the plan",
+                    f"{readable_error(job).rstrip('.')}. The plan shown before was kept.",
+                )
+            elif status == "failed":
                 spec = self.specs.get(job["step"] or "")
                 title = spec.title if spec is not None else label.capitalize()
                 self.notify(f"{title} failed", readable_error(job))
