@@ -454,7 +454,8 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
     view, _, _, _, _ = tab
     _, server = ui
     assert view.plan_code.startswith(view.session_id + ".")
-    assert view.plan_code in view.panel.plan_code.content
+    shown = view.panel.plan_code.content.split(": ", 1)[1].split(". It is saved")[0]
+    assert shown.replace("`", "").replace(" ", "") == view.plan_code  # in wrapping pieces
     before = set(server.tabs.values())
     client = HeadlessClient(server.get_port())
     try:
@@ -471,8 +472,9 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
             title, body = notes.pop()
             assert title == "Cannot open the plan" and words in body, body
             assert other.session_id == own and list(other.drawn) == ["preop"]
-        client.set(other.panel.resume_code, view.plan_code)
-        wait_for(lambda: other.panel.resume_code.value == view.plan_code, "the typed code")
+        pasted = shown.replace("`", "")  # as copied from the panel: pieces between spaces
+        client.set(other.panel.resume_code, pasted)
+        wait_for(lambda: other.panel.resume_code.value == pasted, "the pasted code")
         client.click(other.panel.resume)
         wait_for(lambda: "resection" in other.drawn, "the plan drawn in the new tab")
         idle(other)

@@ -141,10 +141,15 @@ class TabView:
 
     def _show_session(self) -> None:
         self.panel.status.content = f"**glossplan** · session `{self.session_id}` · lengths in mm"
+        # in pieces that wrap in the panel (one 60-character word ran out of it); pasted back,
+        # the spaces between them do not count
+        pieces = " ".join(
+            f"`{self.plan_code[i : i + 20]}`" for i in range(0, len(self.plan_code), 20)
+        )
         self.panel.plan_code.content = (
-            f"This plan's code: `{self.plan_code}`. It is saved as each step completes; after a "
-            "reload of the page or a restart of the planner, paste the code below to come "
-            "back to it. Keep it to yourself: it opens the plan."
+            f"This plan's code: {pieces}. It is saved as each step completes; after a reload of "
+            "the page or a restart of the planner, paste the code below to come back to it. "
+            "Keep it to yourself: it opens the plan."
         )
 
     # running things
@@ -1043,7 +1048,8 @@ class TabView:
         """Show the plan (session) that ``code`` (:func:`plan_code`) names instead of this
         tab's: the tab leaves its own session as it is (saved, reachable by its code) and
         draws the other's steps; a running step of the other plan streams on here."""
-        session_id, sep, token = code.strip().partition(".")
+        code = "".join(code.split())  # as copied from the panel's pieces
+        session_id, sep, token = code.partition(".")
         if not sep or not session_id or not token:
             raise ValueError(
                 "a plan code is the session id, a dot and its key, as this panel showed it"
@@ -1062,7 +1068,7 @@ class TabView:
         self.points, self.halfway_offsets = [], None
         self.selection = self.volume = None
         self.draft_error = None
-        self.session, self.session_id, self.plan_code = session, session_id, code.strip()
+        self.session, self.session_id, self.plan_code = session, session_id, code
         self._state = None
         self._unsubscribe = session.subscribe(self._on_event)
         self._show_session()
