@@ -26,7 +26,7 @@ from app.evaluate import load_case, with_element_volume
 from app.session import SessionManager
 from app.store import Store
 from app.ui import scene as draw
-from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui
+from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui, suture_status
 from app.ui.panel import suture_force_slider
 from sim.suture.stream import SutureParams
 
@@ -498,3 +498,23 @@ def test_readable_error_of_failed_jobs():
         "no equilibrium: it's stuck (StaticSolveError; details in the server log)"
     )
     assert "server log" in readable_error({"error": None, "error_code": "internal_error"})
+
+
+def test_suture_status_reads_the_knots_while_settling():
+    """While settling, the line kept stage 1's 'farthest point 3.12 mm from its target' frozen
+    for every step; it gives the widest knot now, which is what moves."""
+    pull = {
+        "stage": "pull",
+        "step": 1,
+        "max_target_distance_mm": 3.12,
+        "forces_n": [[0.0, 0.3, 0.0], [0.0, -0.1, 0.0]],
+        "knots_mm": [],
+    }
+    assert suture_status(pull) == (
+        "Suturing · pulling · step 1 · farthest point 3.12 mm from its target · largest force "
+        "0.300 N"
+    )
+    assert "at rest" in suture_status({**pull, "step": 0})
+    settle = {**pull, "stage": "settle", "step": 3, "forces_n": []}
+    settle["knots_mm"] = [[[0.0, 0.0, 0.0], [0.0, 0.4, 0.0]], [[1.0, 0.0, 0.0], [1.0, 0.0, 1.5]]]
+    assert suture_status(settle) == "Suturing · settling · step 4 · widest knot 1.50 mm"

@@ -682,17 +682,7 @@ class TabView:
                     thickness=3.0,
                     thickness_units="screen",
                 )
-        force = ""
-        if len(forces):
-            force = f" · largest force {np.linalg.norm(forces, axis=1).max():.3f} N"
-        if frame["stage"] == "pull":  # pull step 0 is the rest state, before the forces act
-            where = f"pulling · step {frame['step']}" if frame["step"] else "pulling · at rest"
-        else:
-            where = f"settling · step {frame['step'] + 1}"
-        self.panel.outcome_info.content = (
-            f"Suturing · {where} · farthest point {frame['max_target_distance_mm']:.2f} mm "
-            f"from its target{force}"
-        )
+        self.panel.outcome_info.content = suture_status(frame)
 
     def draw_suture(self, result, inputs: dict) -> None:
         """The sutured surface; the pull-force slider shows the recorded force (a loaded
@@ -1134,6 +1124,24 @@ DRAWERS: dict[str, StepDrawer] = {
     "postop": StepDrawer(TabView.draw_postop, TabView.clear_postop),
     "maneuvers": StepDrawer(TabView.draw_maneuvers, TabView.clear_maneuvers),
 }
+
+
+def suture_status(frame: dict) -> str:
+    """The panel's line for a streamed suture frame (its JSON dict, mm and N): the stage and
+    step, and while pulling the farthest point's distance to its target and the largest
+    force; while settling the widest knot (the pull's distance stays as stage 1 left it,
+    which read as a frozen number)."""
+    forces = np.asarray(frame["forces_n"], dtype=float).reshape(-1, 3)
+    knots = np.asarray(frame["knots_mm"], dtype=float).reshape(-1, 2, 3)
+    force = f" · largest force {np.linalg.norm(forces, axis=1).max():.3f} N" if len(forces) else ""
+    if frame["stage"] == "pull":  # pull step 0 is the rest state, before the forces act
+        where = f"pulling · step {frame['step']}" if frame["step"] else "pulling · at rest"
+        how = f"farthest point {frame['max_target_distance_mm']:.2f} mm from its target"
+    else:
+        where = f"settling · step {frame['step'] + 1}"
+        gap = np.linalg.norm(knots[:, 0] - knots[:, 1], axis=1).max() if len(knots) else 0.0
+        how = f"widest knot {gap:.2f} mm"
+    return f"Suturing · {where} · {how}{force}"
 
 
 def readable_error(job: dict) -> str:
