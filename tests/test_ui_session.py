@@ -447,6 +447,39 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
     assert "loading the plan" in view.panel.progress_label.content
 
 
+def test_a_bad_resection_volume_is_named_beside_its_sliders(ui, tab):
+    """A volume error ("halfway depth ... must be at least 0.5 mm less than the apex depth")
+    was shown under the delineation, often scrolled out of view of the volume's sliders."""
+    _, server = ui
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        wait_for(lambda: "preop" in view.drawn, "the new tab's pre-op model")
+        idle(view)
+        points = np.asarray(CASE["steps"][1]["inputs"]["points_mm"]) * 1e-3
+        p = view.panel
+        client.set(p.halfway_depth_mm, 39.5)
+        wait_for(lambda: p.halfway_depth_mm.value == 39.5, "the slider")
+
+        def draft():
+            view.points = list(points)
+            view.refresh_draft()
+
+        view.act("draw the draft", draft)
+        wait_for(lambda: p.volume_info.content, "the volume's message")
+        idle(view)
+        assert p.volume_info.content.startswith("⚠ ") and "halfway depth" in p.volume_info.content
+        assert (
+            "⚠" not in p.delineation_info.content and "selected area" in p.delineation_info.content
+        )
+        assert p.resect.disabled and "halfway depth" in p.resect.hint
+        client.set(p.halfway_depth_mm, 5.0)
+        wait_for(lambda: not p.volume_info.content, "the message gone with the fault")
+    finally:
+        client.close()
+
+
 def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
     """A reload (a new tab, a new session) or a restart left the plan unreachable from the UI.
     The panel shows each plan's code; pasted into another tab, that tab shows the plan, with

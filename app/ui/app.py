@@ -356,7 +356,7 @@ class TabView:
         done = self.done()
         if "preop" not in done or "resection_volume" in done:
             return
-        selection, volume, error = self.selection, None, None
+        selection, volume, error, volume_error = self.selection, None, None, None
         if "delineation" not in done:
             draw.draw_delineation(self.scene, "/plan/delineation", np.reshape(self.points, (-1, 3)))
             values = self.session.values("preop")
@@ -376,15 +376,18 @@ class TabView:
             try:
                 volume = self.preview("resection_volume", self.volume_inputs(selection), values)
             except ValueError as exc:
-                error = str(exc)
+                volume_error = str(exc)
         self.selection, self.volume = selection, volume
-        self._set_draft_error(error)
+        self._set_draft_error(error, volume_error)
         self._draw_selection()
         self._draw_volume()
 
-    def _set_draft_error(self, message: str | None) -> None:
-        """Record what keeps the draft from being resected (None: nothing) and say it."""
-        self.draft_error = message
+    def _set_draft_error(self, message: str | None, volume_message: str | None = None) -> None:
+        """Record what keeps the draft from being resected (None: nothing) and say it: what is
+        wrong with the delineation under it, with the volume in the Resection volume folder
+        (where its sliders are; it was shown under the delineation, often out of view)."""
+        self.draft_error = message or volume_message
+        self.panel.volume_info.content = f"⚠ {volume_message}" if volume_message else ""
         n = len(self.points)
         if "delineation" in self.done():
             info = "Delineation recorded; undo the steps back to it to change it."

@@ -63,6 +63,7 @@ class Panel:
     view_mode: viser.GuiDropdownHandle
     muscle_groups: dict[str, viser.GuiCheckboxHandle]
     delineation_info: viser.GuiMarkdownHandle
+    volume_info: viser.GuiMarkdownHandle
     undo_point: viser.GuiButtonHandle
     clear_points: viser.GuiButtonHandle
     apex_depth_mm: viser.GuiSliderHandle
@@ -148,6 +149,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         clear_points = gui.add_button("Clear points", icon=viser.Icon.TRASH)
 
     with gui.add_folder("Resection volume"):
+        volume_info = gui.add_markdown("")
         apex_depth_mm = gui.add_slider("Apex depth (mm)", *sliders["apex_depth"])
         halfway_scale = gui.add_slider("Halfway scale", *sliders["halfway_scale"])
         halfway_depth_mm = gui.add_slider("Halfway depth (mm)", *sliders["halfway_depth"])
@@ -222,6 +224,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         view_mode=view_mode,
         muscle_groups=muscle_groups,
         delineation_info=delineation_info,
+        volume_info=volume_info,
         undo_point=undo_point,
         clear_points=clear_points,
         apex_depth_mm=apex_depth_mm,
