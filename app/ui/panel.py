@@ -110,7 +110,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
     import numpy as np
 
     sliders = volume_sliders()
-    gui.configure_theme(control_layout="floating", control_width="medium", dark_mode=False)
+    gui.configure_theme(control_layout="floating", control_width="large", dark_mode=False)
     status = gui.add_markdown("**glossplan**: connecting to a new session…")
 
     with gui.add_folder("Come back to a plan", expand_by_default=False):
