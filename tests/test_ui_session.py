@@ -381,9 +381,20 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert title == "Cannot run the maneuvers" and body
     assert "Traceback" not in body
 
-    # undo the maneuvers and the post-op model; a post-op build that fails unexpectedly
+    # undo the maneuvers and the post-op model (each asks first: they took time to compute;
+    # kept once, then undone); a post-op build that fails unexpectedly
+    client.click(view.panel.undo_step)
+    wait_for(lambda: view.undo_dialog is not None, "the undo's question", 30)
+    _, _, keep = view.undo_dialog
+    client.click(keep)
+    idle(view)
+    assert [s["step"] for s in view.session.state()["steps"]] == steps  # kept
     for _ in range(2):
+        asked = view.undo_dialog
         client.click(view.panel.undo_step)
+        wait_for(lambda asked=asked: view.undo_dialog is not asked, "the undo's question", 30)
+        _, confirm, _ = view.undo_dialog
+        client.click(confirm)
         n = len(steps) - 1
         wait_for(lambda n=n: len(view.session.state()["steps"]) == n, "the undo", 30)
         steps = steps[:-1]

@@ -121,6 +121,8 @@ class TabView:
         self.volume = None
         """The selection and resection volume on show (preview or recorded), or None."""
         self.draft_error: str | None = None
+        self.undo_dialog: tuple | None = None
+        """The last confirmation dialog of an undo: (modal, confirm, keep) handles."""
         self.maneuver_inputs: dict = {}
         """Inputs of the ``maneuvers`` step that "Run maneuvers" records ({}: the paper's six
         maneuvers on the post-op model and six fibrosis variants, and the planned post-op
@@ -912,7 +914,7 @@ class TabView:
 
         @p.undo_step.on_click
         def _(_event) -> None:
-            self.act("undo", self.session.undo)
+            self.act("undo", self._ask_undo)
 
         @p.cancel.on_click
         def _(_event) -> None:
@@ -939,6 +941,37 @@ class TabView:
         @p.download_report.on_click
         def _(event) -> None:
             self.act("download the results", lambda: self._download_results(event.client))
+
+    def _ask_undo(self) -> None:
+        """Undo the last step; a heavy one (resection, suture, post-op model, maneuvers:
+        seconds to minutes of computing) only once the surgeon confirms it in a dialog (one
+        stray click took a minute of maneuvers away)."""
+        done = self.done()
+        if not done:
+            raise ValueError("the plan has no step to undo")
+        spec = self.specs[done[-1]]
+        if not spec.heavy:
+            self.session.undo()
+            return
+        gui = self.client.gui
+        modal = gui.add_modal(f"Undo the {spec.title.lower()}?")
+        with modal:
+            gui.add_markdown(
+                f"This takes the {spec.title.lower()} and its results out of the saved plan; "
+                "computing them again takes time. Save the plan file first to keep a copy."
+            )
+            confirm = gui.add_button("Undo it", color="red")
+            keep = gui.add_button("Keep it")
+        self.undo_dialog = (modal, confirm, keep)
+
+        @confirm.on_click
+        def _(_event) -> None:
+            modal.close()
+            self.act("undo", self.session.undo)
+
+        @keep.on_click
+        def _(_event) -> None:
+            modal.close()
 
     def _undo_point(self) -> None:
         if "delineation" in self.done():
