@@ -184,9 +184,20 @@ def test_each_invalid_chain_raises_its_error(box, box_index):
     before = box.vertices.copy()
     cases = [
         (square[:2], TooFewPointsError, "too_few_points", "at least 3"),
-        (square + [0, 0, 0.003], PointOffSurfaceError, "point_off_surface", "3.00 mm"),
-        (square[[0, 2, 1, 3]], SelfIntersectingChainError, "self_intersecting_chain", "crosses"),
-        (square[[0, 0, 1, 2]], DegenerateChainError, "degenerate_chain", "coincide"),
+        # points are numbered as clicked, from 1 (a surgeon's first point is not "#0")
+        (
+            square + [0, 0, 0.003],
+            PointOffSurfaceError,
+            "point_off_surface",
+            r"points 1 \(3.00 mm\), 2 \(3.00 mm\), 3 \(3.00 mm\), 4 \(3.00 mm\)",
+        ),
+        (
+            square[[0, 2, 1, 3]],
+            SelfIntersectingChainError,
+            "self_intersecting_chain",
+            "crosses itself: the segment from point 1 to 2 meets the one from 3 to 4",
+        ),
+        (square[[0, 0, 1, 2]], DegenerateChainError, "degenerate_chain", "points 1 and 2 \\(co"),
         (
             np.array([[-0.01, 0, h], [0, 0, h], [0.01, 0, h]]),
             DegenerateChainError,

@@ -154,10 +154,11 @@ def snap_to_surface(
     closest, distance, face = closest_point(surface, points)
     far = np.flatnonzero(distance > tolerance)
     if far.size:
-        listing = ", ".join(f"#{i} ({distance[i] * 1e3:.2f} mm)" for i in far[:5])
+        listing = ", ".join(f"{i + 1} ({distance[i] * 1e3:.2f} mm)" for i in far[:5])
         raise PointOffSurfaceError(
             f"{far.size} delineation point(s) lie more than {tolerance * 1e3:g} mm from the "
-            f"surface: {listing}"
+            f"surface: point{'s' if far.size > 1 else ''} {listing} (counting from 1 in the "
+            "order clicked)"
         )
     return closest, distance, face
 
@@ -231,8 +232,8 @@ def chain_outline(chain: np.ndarray, normal: np.ndarray) -> np.ndarray:
     if short.size:
         i = int(short[0])
         raise DegenerateChainError(
-            f"delineation points #{i} and #{(i + 1) % n} coincide ({seg[i] * 1e3:.3f} mm apart; "
-            f"at least {MIN_SEGMENT * 1e3:g} mm needed)"
+            f"delineation points {i + 1} and {(i + 1) % n + 1} (counting from 1) coincide "
+            f"({seg[i] * 1e3:.3f} mm apart; at least {MIN_SEGMENT * 1e3:g} mm needed)"
         )
     u, v = _plane_basis(normal)
     rel = chain - chain.mean(axis=0)
@@ -245,8 +246,9 @@ def chain_outline(chain: np.ndarray, normal: np.ndarray) -> np.ndarray:
     if crossing.any():
         a, b = int(i[crossing][0]), int(j[crossing][0])
         raise SelfIntersectingChainError(
-            f"the delineation chain crosses itself: segment #{a}-#{(a + 1) % n} meets segment "
-            f"#{b}-#{(b + 1) % n}; click the points in order around the area"
+            f"the delineation chain crosses itself: the segment from point {a + 1} to "
+            f"{(a + 1) % n + 1} meets the one from {b + 1} to {(b + 1) % n + 1} (counting from "
+            "1); click the points in order around the area"
         )
     area = 0.5 * float(np.sum(q[:, 0] * q1[:, 1] - q1[:, 0] * q[:, 1]))
     perimeter = float(np.linalg.norm(q1 - q, axis=1).sum())
