@@ -74,7 +74,8 @@ def build_postop(
     """The post-op model of a :class:`sim.suture.SutureResult` ``sutured``.
 
     ``element_volume`` m^3 (paper: 16 mm^3 = 1.6e-8); ``fibrosis_extent_m`` >= 0 m (0: no
-    fibrosis); ``fibrosis_factor`` >= 1. ``attachments``: jaw/hyoid/tip reference points
+    fibrosis); ``fibrosis_factor`` >= 1 (1: as stiff as healthy tissue, so no fibrosis
+    either). ``attachments``: jaw/hyoid/tip reference points
     (default: the built-in tongue's); ``sigma_max`` (B,) Pa per bundle (default: the pre-op
     calibration); ``strings``: string muscles in space (default: the reference
     styloglossus). Raises :class:`PostopError` for bad parameters (and
@@ -89,9 +90,9 @@ def build_postop(
     sigma = builtin_sigma_max() if sigma_max is None else np.asarray(sigma_max, dtype=float)
     tongue = voxel_model_from(voxel, sutured.field, sigma, strings)
     distance = scar_distances(voxel.mesh.centroids(), sutured.scar_points)
-    fibrosis = (
+    fibrosis = (  # a factor of 1 is tissue as stiff as healthy tissue: no scar to flag
         distance <= fibrosis_extent_m
-        if fibrosis_extent_m > 0
+        if fibrosis_extent_m > 0 and fibrosis_factor > 1
         else np.zeros_like(distance, dtype=bool)
     )
     return PostopModel(tongue, fibrosis, float(fibrosis_extent_m), float(fibrosis_factor), distance)

@@ -59,6 +59,10 @@ def test_postop_model_and_fibrosis(case):
     assert len(m.tongue.fibres) > 0 and len(m.voxel.jaw_nodes) > 0
     assert np.all(m.scar_distance[m.fibrosis] <= 7 * MM)
     np.testing.assert_allclose(m.fibrosis_scale()[m.fibrosis], 6.0)
+    # stiffness x 1 is no scar: nothing flagged (the UI painted 13 elements grey "fibrotic")
+    unscarred = build_postop(result, 141 * MM3, 14 * MM, 1.0)
+    assert unscarred.fibrosis_count == 0
+    np.testing.assert_array_equal(unscarred.fibrosis_scale(), 1.0)
 
 
 def test_a_post_op_model_of_the_untouched_rest_shape_is_the_pre_op_model():

@@ -32,8 +32,8 @@ INPUT_SCHEMA = {
             "minimum": 1.0,
             "maximum": 100.0,
             "default": 6.0,
-            "description": "stiffness of scar tissue relative to healthy tissue (paper: 6, 12 "
-            "or 24)",
+            "description": "stiffness of scar tissue relative to healthy tissue (1: no "
+            "fibrosis; paper: 6, 12 or 24)",
         },
     },
     "additionalProperties": False,
