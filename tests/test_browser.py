@@ -484,8 +484,10 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         other.close()
     page.call("Page.bringToFront")  # a background tab may not repaint (one CI run timed out)
 
-    # undo the resection from the page: the post-op tongue goes, the plan is one step shorter
+    # undo the resection from the page (a heavy step: the planner asks first, in a dialog):
+    # the post-op tongue goes, the plan is one step shorter
     page.click(*wait_for(lambda: page.centre_of("Undo last step", "button"), "the Undo button"))
+    page.click(*wait_for(lambda: page.centre_of("Undo it", "button"), "the dialog's Undo it"))
     wait_for(lambda: "resection" not in view.drawn or None, "the undo")
     assert [st["step"] for st in view.session.state()["steps"]] == [
         "preop",
