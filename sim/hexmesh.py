@@ -94,6 +94,19 @@ class HexMesh:
     hexes: np.ndarray
     fixed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
+    def __post_init__(self) -> None:
+        nodes, hexes = np.asarray(self.nodes), np.asarray(self.hexes)
+        fixed = np.asarray(self.fixed)
+        if nodes.ndim != 2 or nodes.shape[1] != 3 or not np.all(np.isfinite(nodes)):
+            raise ValueError(f"nodes must be (N, 3) finite positions in m, got {nodes.shape}")
+        if hexes.ndim != 2 or hexes.shape[1] != 8:
+            raise ValueError(f"hexes must be (E, 8) node indices, got {hexes.shape}")
+        for name, index in (("hexes", hexes), ("fixed", fixed)):
+            if index.size and not np.issubdtype(index.dtype, np.integer):
+                raise ValueError(f"{name} must hold integer node indices, got {index.dtype}")
+            if index.size and (index.min() < 0 or index.max() >= len(nodes)):
+                raise ValueError(f"{name} refers to a node outside [0, {len(nodes)})")
+
     @property
     def node_count(self) -> int:
         return len(self.nodes)

@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from sim.hexmesh import HEX_CORNERS, EmbeddedPoints, HexMesh, trilinear_weights
@@ -166,12 +167,18 @@ def voxelize(
 
     ``vertices`` (V, 3) m, ``faces`` (F, 3) int; ``element_volume`` in m^3. Raises
     :class:`VoxelMeshError` for a non-positive element volume, a mesh over
-    :data:`MAX_ELEMENTS` elements, or a surface that encloses no element.
+    :data:`MAX_ELEMENTS` elements, a surface that is not closed (its inside is undefined:
+    the parity test would fill columns through a hole) or one that encloses no element.
     """
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64)
     if not np.isfinite(element_volume) or element_volume <= 0:
         raise VoxelMeshError(f"element volume must be positive, got {element_volume!r} m^3")
+    if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
+        raise VoxelMeshError(
+            "the surface is not closed (an edge is not shared by exactly two triangles), so "
+            "it has no inside to fill with elements"
+        )
     h = float(element_volume) ** (1.0 / 3.0)
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     ymax = max(abs(lo[1]), abs(hi[1]))

@@ -124,6 +124,21 @@ def test_inverse_command_json(tongue, capsys):
     assert out["excitations"]["GGP"] == pytest.approx(0.2, abs=0.02)
 
 
+def test_inverse_command_exits_3_for_an_unreachable_target(tongue, capsys):
+    """A target 15 mm to the side of what SL reaches: the closest configuration is printed
+    (JSON and text), and the exit status tells a script that the target was missed."""
+    model, passive = tongue
+    target_mm = (forward_tracked(model, {"SL": 0.15}, start=passive)[0] + [0, 0.015, 0]) * 1e3
+    argv = ["inverse", "--target-mm", ",".join(f"{v:.4f}" for v in target_mm)]
+    argv += ["--muscles", "SL", "--element-volume", "141"]
+    assert main([*argv, "--json"]) == 3
+    out = json.loads(capsys.readouterr().out)
+    assert not out["reachable"] and out["status"] == "unreachable"
+    assert out["residual_mm"] == pytest.approx(15, abs=0.5)
+    assert main(argv) == 3
+    assert "NOT reachable: closest configuration" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

@@ -27,7 +27,7 @@ from app.session import SessionManager
 from app.store import Store
 from app.ui import scene as draw
 from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui, suture_status
-from app.ui.panel import suture_force_slider
+from app.ui.panel import suture_force_slider, volume_summary
 from sim.suture.stream import SutureParams
 
 CASE = with_element_volume(
@@ -486,7 +486,14 @@ def test_a_bad_resection_volume_is_named_beside_its_sliders(ui, tab):
         )
         assert p.resect.disabled and "halfway depth" in p.resect.hint
         client.set(p.halfway_depth_mm, 5.0)
-        wait_for(lambda: not p.volume_info.content, "the message gone with the fault")
+        wait_for(lambda: "⚠" not in p.volume_info.content, "the message gone with the fault")
+        idle(view)
+        # in its place, what the volume removes, before the surgeon resects
+        shown = view.volume
+        assert p.volume_info.content == volume_summary(shown)
+        cm3 = float(p.volume_info.content.split("Removes ")[1].split(" cm³")[0])
+        np.testing.assert_allclose(cm3 * 1e-6, shown.mesh().volume, atol=0.006e-6)
+        assert 0.5 < cm3 < 10 and "closure line" in p.volume_info.content
     finally:
         client.close()
 

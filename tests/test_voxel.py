@@ -101,3 +101,36 @@ def test_bad_element_volume(ev, message):
     s = preop_surface()
     with pytest.raises(VoxelMeshError, match=message):
         voxelize(s.vertices, s.faces, ev, reference_attachments())
+
+
+def test_an_open_surface_is_refused():
+    """A sphere with one triangle removed has no inside: the z-ray parity would fill the
+    columns under the hole. It is refused instead of voxelised."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
+    att = Attachments(
+        jaw=np.array([[0, 0, -0.02]]), hyoid=np.array([[0.02, 0, 0]]), tip=np.array([-0.02, 0, 0])
+    )
+    assert voxelize(sphere.vertices, sphere.faces, 8e-9, att).mesh.element_count > 0
+    with pytest.raises(VoxelMeshError, match="not closed"):
+        voxelize(sphere.vertices, sphere.faces[1:], 8e-9, att)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(nodes=np.zeros((8, 2))), "nodes must be"),
+        (dict(nodes=np.full((8, 3), np.nan)), "nodes must be"),
+        (dict(hexes=np.arange(6)[None]), "hexes must be"),
+        (dict(hexes=np.arange(1, 9)[None]), "hexes refers to a node outside"),
+        (dict(hexes=np.arange(8.0)[None]), "integer node indices"),
+        (dict(fixed=np.array([-1])), "fixed refers to a node outside"),
+        (dict(fixed=np.array([8])), "fixed refers to a node outside"),
+    ],
+)
+def test_hex_mesh_refuses_bad_arrays(change, message):
+    from sim.hexmesh import HEX_CORNERS, HexMesh
+
+    cube = dict(nodes=np.asarray(HEX_CORNERS, float) * 0.01, hexes=np.arange(8)[None])
+    np.testing.assert_allclose(HexMesh(**cube).element_volumes(), [1e-6])  # a 1 cm cube
+    with pytest.raises(ValueError, match=message):
+        HexMesh(**{**cube, **change})

@@ -10,11 +10,18 @@ from app.commands.values import element_volume_mm3
 MM = 1e-3  # m per mm
 MM3 = 1e-9  # m^3 per mm^3
 
+UNREACHABLE = 3
+"""Exit status when the target is out of reach (the closest configuration is still printed,
+so a script can tell it from a reached target without parsing the output)."""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "inverse",
         help="find muscle excitations that bring the tongue tip to a target (inverse simulation)",
+        description="Find muscle excitations that bring the tongue tip to a target. Exit "
+        f"status 0: the target was reached; {UNREACHABLE}: it was not, and the closest "
+        "configuration found is printed; 2: bad input; 1: the simulation failed.",
     )
     p.add_argument(
         "--target-mm",
@@ -97,7 +104,7 @@ def run(args) -> int:
     }
     if args.json:
         print(json.dumps(summary, indent=2))
-        return 0
+        return 0 if result.reachable else UNREACHABLE
     active = {k: v for k, v in result.excitations.items() if v > 5e-3}
     print(
         f"Inverse simulation, voxel model {args.element_volume:g} mm^3: target "
@@ -109,4 +116,4 @@ def run(args) -> int:
         + (", ".join(f"{k} {v:.3f}" for k, v in active.items()) or "none above 0.005")
         + f"\n  {result.iterations} iterations, {result.seconds:.2f} s"
     )
-    return 0
+    return 0 if result.reachable else UNREACHABLE

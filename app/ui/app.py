@@ -38,7 +38,7 @@ from app.steps.suture import warnings_of as suture_warnings
 from app.ui import scene as draw
 from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
 from app.ui.painter import Painter
-from app.ui.panel import Panel, build_panel, set_enabled
+from app.ui.panel import Panel, build_panel, set_enabled, volume_summary
 from app.worker import INTERNAL_ERROR
 from sim.reference import GROUPS, load_palate
 
@@ -389,7 +389,7 @@ class TabView:
         wrong with the delineation under it, with the volume in the Resection volume folder
         (where its sliders are; it was shown under the delineation, often out of view)."""
         self.draft_error = message or volume_message
-        self.panel.volume_info.content = f"⚠ {volume_message}" if volume_message else ""
+        self._show_volume(volume_message)
         n = len(self.points)
         if "delineation" in self.done():
             info = "Delineation recorded; undo the steps back to it to change it."
@@ -404,6 +404,15 @@ class TabView:
             info += f"\n\n⚠ {message}"
         self.panel.delineation_info.content = info
         self._update_controls()
+
+    def _show_volume(self, message: str | None = None) -> None:
+        """The Resection volume folder's line: what is wrong with the draft volume, else what
+        the shown volume removes (nothing without one)."""
+        if message:
+            text = f"⚠ {message}"
+        else:
+            text = "" if self.volume is None else volume_summary(self.volume)
+        self.panel.volume_info.content = text
 
     def _points_mm(self) -> list[list[float]]:
         return (np.reshape(self.points, (-1, 3)) / MM).tolist()
@@ -596,11 +605,13 @@ class TabView:
         self.halfway_offsets = None if offsets is None else np.asarray(offsets) * MM
         self.volume = volume
         self._draw_volume()
+        self._show_volume()
 
     def clear_resection_volume(self, inputs: dict) -> None:
         """Undone: the recorded parameters stay in the sliders as the draft."""
         self.volume = None
         self._draw_volume()
+        self._show_volume()
 
     def draw_resection(self, resection, inputs: dict) -> None:
         s, p = self.scene, self.panel

@@ -94,6 +94,16 @@ class Panel:
     download_report: viser.GuiButtonHandle
 
 
+def volume_summary(volume) -> str:
+    """What the draft or recorded resection volume removes, for the Resection volume folder:
+    its volume in cm³ and the closure line's length and the area's width across it, mm."""
+    c = volume.closure
+    return (
+        f"Removes {volume.volume * 1e6:.2f} cm³ · closure line {c.length * 1e3:.0f} mm, "
+        f"area {c.width * 1e3:.0f} mm across it"
+    )
+
+
 def legend_html(groups: tuple[str, ...]) -> str:
     """A colour legend of the muscle groups (paper Figure 2's colours are ours to choose)."""
     items = "".join(
