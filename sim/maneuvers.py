@@ -269,12 +269,8 @@ def equilibrium(
 def rest_tip(tongue: TongueModel, fibrosis_scale: np.ndarray | None = None, gravity: bool = True):
     """(tip (3,) m, positions (N, 3) m) of the model at rest under gravity; without it
     (``gravity=False``) the mesh's own shape, the stress-free state with no load and no
-    muscle active (not solved for: with no load to scale the tolerance by, Newton would
-    chase the round-off of the residual, 1e-12 N at 16 mm^3 with fibrosis)."""
-    if not gravity:
-        x = np.array(tongue.mesh.nodes, dtype=float)
-        return tongue.tip_position(x), x
-    res = equilibrium(tongue, np.zeros(len(tongue.bundle_names)), fibrosis_scale)
+    muscle active (the solve ends at once)."""
+    res = equilibrium(tongue, np.zeros(len(tongue.bundle_names)), fibrosis_scale, gravity=gravity)
     return tongue.tip_position(res.x), res.x
 
 

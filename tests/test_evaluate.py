@@ -239,9 +239,9 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
 
 def test_without_gravity_the_rest_is_the_mesh_and_travel_starts_there(coarse_models):
     """gravity=False (the fibrosis study's control): with no load and no excitation the
-    equilibrium is the stress-free mesh itself, for any fibrosis (a tongue pushed out of
-    shape springs back to it); gravity lowers the tip; and a maneuver's travel is measured
-    from the mesh's own shape."""
+    equilibrium is the stress-free mesh itself, found at once, for any fibrosis (a tongue
+    pushed out of shape springs back to it); gravity lowers the tip; and a maneuver's travel
+    is measured from the mesh's own shape."""
     from sim.maneuvers import ActivationPattern, rest_tip
 
     model, _ = coarse_models
@@ -256,6 +256,9 @@ def test_without_gravity_the_rest_is_the_mesh_and_travel_starts_there(coarse_mod
     for s in (None, scale):
         back = equilibrium(model, zero, s, start=pushed, gravity=False)
         np.testing.assert_allclose(back.x, nodes, atol=1e-6)  # 0.2 mm push, rtol 1e-6
+        # from rest the residual is round-off (1.7e-12 N with fibrosis, over atol): the solve
+        # takes it for converged instead of chasing it for 225 iterations
+        assert equilibrium(model, zero, s, gravity=False).iterations == 0
         tip, x = rest_tip(model, s, gravity=False)
         np.testing.assert_array_equal(x, nodes)
         np.testing.assert_array_equal(tip, tip_mesh)

@@ -112,6 +112,26 @@ def test_cantilever_under_gravity_converges_under_refinement():
     assert d2 < 0.5 * d1, (tips, d1, d2)
 
 
+def test_an_unloaded_solve_ends_at_rest_and_the_round_off_floor_spares_loaded_ones():
+    """With no load the relative tolerance is nil; the residual of the stress-free mesh is
+    round-off, which Newton cannot reduce. The floor roundoff_force bounds it, so the solve
+    ends at once, at rest, for any stiffness; under gravity the floor stays under a tenth of
+    the relative tolerance, so loaded solves converge as before."""
+    from sim.fem.static import roundoff_force
+
+    model = _cantilever((8, 2, 2), size=(0.04, 0.01, 0.01))
+    free = int(model.discretization.free_dofs.sum())
+    for stiffer in (1.0, 24.0, 1e4):
+        m = model.with_stiffness_scale(np.full(model.mesh.element_count, stiffer))
+        res = solve_static(m.with_gravity((0.0, 0.0, 0.0)))
+        assert res.converged and res.iterations == 0
+        np.testing.assert_array_equal(res.x, m.mesh.nodes)
+        loaded = solve_static(m)
+        assert loaded.iterations > 0 and loaded.residual_norms[-1] <= loaded.tolerance
+        if stiffer <= 24.0:  # the tongue's range: fibrosis up to 24 times
+            assert roundoff_force(m, free) < 0.1 * (loaded.tolerance - 1e-12)
+
+
 def test_unreachable_equilibrium_raises():
     model = _cantilever((4, 1, 1), law=MooneyRivlin())
     with pytest.raises(StaticSolveError, match="did not converge"):

@@ -6,8 +6,10 @@ state with half the load increment, doubling the increment again after each succ
 the increment falls below ``min_load_step`` it raises :class:`StaticSolveError` (or returns
 an unconverged result with ``raise_on_failure=False``).
 
-Convergence: ‖R‖ <= rtol · max(‖R(x0; λ=1)‖, ‖f_gravity‖) + atol, the 2-norm over the free
-DOFs, in newtons. Where the tangent is indefinite (muscles far from their equilibrium), the
+Convergence: ‖R‖ <= rtol · max(‖R(x0; λ=1)‖, ‖f_gravity‖) + max(atol, r_eps), the 2-norm
+over the free DOFs, in newtons; r_eps (:func:`roundoff_force`) is the round-off of the
+residual itself, so a solve with no load, whose relative term is nil, ends at once instead of
+chasing it. Where the tangent is indefinite (muscles far from their equilibrium), the
 Newton matrix is shifted towards its diagonal until it is positive definite (see
 :class:`NewtonShift`), so steps stay short instead of heading for a distant saddle.
 """
@@ -638,6 +640,16 @@ def newton(system, x, lam, tol, factor, opts, norms):
     return x, rn <= tol, opts.max_iterations
 
 
+def roundoff_force(model: FEModel, free_dofs: int) -> float:
+    """N: a bound on the round-off of ‖R‖, 64 ε σ A √n with σ the largest element's bulk
+    modulus (its stiffness scale included), A the mean element's face area and n the free
+    DOFs. The residual of a stress-free mesh at rest is a few ε σ A √n (1.4e-12 N at
+    141 mm^3 with elements 24 times stiffer, above the 1e-12 N of ``atol``)."""
+    volume = float(model.discretization.node_volume.sum()) / max(model.mesh.element_count, 1)
+    stress = float(np.max(model.scale)) * model.material.kappa
+    return 64.0 * np.finfo(float).eps * stress * volume ** (2.0 / 3.0) * np.sqrt(free_dofs)
+
+
 def solve_static(
     model: FEModel,
     loads: Loads | None = None,
@@ -670,7 +682,7 @@ def solve_static(
     if not valid:
         raise StaticSolveError("the initial positions have inverted elements", 0.0, ())
     scale = max(system.norm(r_full), force_norm(system.gravity[system.free.all(1)]))
-    tol = opts.rtol * scale + opts.atol
+    tol = opts.rtol * scale + max(opts.atol, roundoff_force(model, int(system.free.sum())))
     norms: list[float] = []
     steps: list[float] = []
     factor = SparseFactor(symmetric=True)
