@@ -419,6 +419,8 @@ class ApiHandler(BaseHTTPRequestHandler):
             self._error(exc.status, exc.code, exc.message, getattr(exc, "headers", None))
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True
+        except TimeoutError:  # a client that stalled mid-body: drop it, nothing to answer
+            self.close_connection = True
         except Exception:  # noqa: BLE001 -- answer 500 rather than drop the connection
             log.exception("internal error on %s %s", method, self.path)
             self._error(500, "internal", "internal server error")

@@ -112,6 +112,10 @@ def load_case(path: str | Path) -> dict:
         raise ValueError(f"cannot read case file {str(path)!r}: {exc.strerror or exc}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"case file {str(path)!r} is not valid JSON: {exc}") from None
+    except RecursionError:  # the parser's own limit: about a thousand levels
+        raise ValueError(
+            f"case file {str(path)!r} nests its arrays or objects too deeply to be a case"
+        ) from None
 
 
 def planned_steps(case: Mapping, element_volume_mm3: float | None = None) -> list[tuple]:

@@ -234,7 +234,24 @@ class SessionWorker:
             if item is None:
                 self._drain()
                 return
-            self._execute(*item)
+            try:
+                self._execute(*item)
+            except Exception:  # noqa: BLE001 -- recording or announcing a job failed
+                self._abandon(item[0])
+
+    def _abandon(self, job: Job) -> None:
+        """After a failure outside the task (saving the job's status, or an event's
+        subscriber reading an unreadable plan): the job ends as failed if it had not ended,
+        its waiters wake, and the worker goes on to the next job (its thread died, the
+        request hung and every later job stayed queued)."""
+        log.error("job %s could not be recorded:\n%s", job.id, traceback.format_exc())
+        with job._lock:
+            if job.status in ("queued", "running"):
+                job.status, job.message = "failed", "failed"
+                job.error = "the planner could not record this job (details in the server log)"
+                job.error_code, job.error_type = INTERNAL_ERROR, None
+                job.updated = time.time()
+        job._finished.set()
 
     def _drain(self) -> None:
         while True:

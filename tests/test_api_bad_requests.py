@@ -268,6 +268,26 @@ def test_connection_stays_usable_after_refused_body(sessions):
     conn.close()
 
 
+def test_a_client_that_stalls_mid_body_is_dropped_quietly(sessions, monkeypatch, capfd):
+    """A body of 2 of its 100 bytes: at the timeout the server printed a traceback of the
+    read (socket.timeout) and of answering it; now it closes the connection, logs nothing
+    and goes on answering."""
+    from app.api import ApiHandler
+
+    session_id, c = sessions["preop"]
+    monkeypatch.setattr(ApiHandler, "timeout", 0.5)
+    head = (
+        f"POST /api/sessions/{session_id}/steps/delineation HTTP/1.1\r\n"
+        f"Host: {c.host}:{c.port}\r\nAuthorization: Bearer {c.token}\r\n"
+        'Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{"'
+    )
+    reply = _raw(c, head.encode())
+    assert reply == b""  # closed unanswered
+    assert "Traceback" not in capfd.readouterr().err
+    monkeypatch.undo()
+    assert c.get(f"/api/sessions/{session_id}").status == 200
+
+
 def _raw(c: Client, request: bytes) -> bytes:
     with socket.create_connection((c.host, c.port), timeout=10) as s:
         s.sendall(request)

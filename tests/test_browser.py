@@ -461,6 +461,10 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
         postop = tmp_path / "postop.json"
         postop.write_text(json.dumps(case))
         other.upload(str(postop))
+        # over a plan beyond the pre-op model, the load asks first
+        answer = wait_for(lambda: other.centre_of("Load it", "button"), "the dialog's Load it")
+        assert other.text_contains("Load postop.json?")
+        other.click(*answer)
         wait_for(lambda: "postop" in second.drawn or None, "the post-op model", timeout=180.0)
         assert second.painter.idle(TIMEOUT)
         model = second.session.value("postop")

@@ -53,6 +53,16 @@ def test_evaluate_checks_the_case_itself_before_an_element_volume_override(capsy
     assert not (tmp_path / "o").exists()  # a refused case makes no folder
 
 
+@pytest.mark.parametrize("depth", [2_000, 200_000])
+def test_evaluate_refuses_a_case_nested_too_deeply(capsys, tmp_path, depth):
+    """200,000 nested '[' ended in a RecursionError traceback, exit 1."""
+    path = tmp_path / "deep.json"
+    path.write_text("[" * depth + "]" * depth)
+    argv = ["evaluate", str(path), "--out", str(tmp_path / "o"), "--quiet"]
+    refused(capsys, argv, "nests its arrays or objects too deeply")
+    assert not (tmp_path / "o").exists()
+
+
 def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):
     refused(capsys, ["evaluate", str(tmp_path), "--out", str(tmp_path / "o")], "case file")
 

@@ -57,3 +57,16 @@ def test_mesh_of_a_user_surface(tmp_path, capsys):
     assert main(["mesh", "--surface", str(tmp_path / "ball.stl"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert abs(out["volume_cm3"] - 4 / 3 * 3.14159 * 2.5**3) < 2.0
+
+
+def test_mesh_asks_whether_a_tiny_surface_is_in_metres(tmp_path, capsys):
+    """A 60 x 40 x 30 mm box saved in metres read as 0.06 mm across, and the error said to
+    choose a smaller element volume."""
+    import trimesh
+
+    trimesh.creation.box(extents=(0.06, 0.04, 0.03)).export(tmp_path / "box_m.stl")
+    assert main(["mesh", "--surface", str(tmp_path / "box_m.stl"), "--element-volume", "141"]) == 2
+    err = capsys.readouterr().err
+    assert "spans only 0.06 x 0.04 x 0.03 mm: is it in metres?" in err, err
+    trimesh.creation.box(extents=(60, 40, 30)).export(tmp_path / "box_mm.stl")
+    assert main(["mesh", "--surface", str(tmp_path / "box_mm.stl"), "--element-volume", "141"]) == 0

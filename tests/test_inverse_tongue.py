@@ -136,7 +136,11 @@ def test_inverse_command_exits_3_for_an_unreachable_target(tongue, capsys):
     assert not out["reachable"] and out["status"] == "unreachable"
     assert out["residual_mm"] == pytest.approx(15, abs=0.5)
     assert main(argv) == 3
-    assert "NOT reachable: closest configuration" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "NOT reachable: closest configuration" in out and "in mm" not in out  # 15 mm off
+    far = ["inverse", "--target-mm", "0.0575,0,0.099", "--element-volume", "141"]
+    assert main([*far, "--muscles", "SL"]) == 3  # metres given as mm: ~97 mm off
+    assert "beyond the tip's reach: coordinates are in mm" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

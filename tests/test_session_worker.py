@@ -168,6 +168,42 @@ def test_failures_are_reported_and_the_worker_goes_on():
     w.close(5)
 
 
+def test_a_failure_to_record_or_announce_a_job_ends_it_and_the_worker_goes_on():
+    """A subscriber that raised on a job's last event (it read an unreadable stored plan)
+    killed the worker thread: the request waiting for the job hung, and every later job of
+    the session stayed queued. Now the job ends (done stays done: its result was committed;
+    one that could not be saved as running fails), and the next jobs run."""
+    rec = Recorder()
+    emit, persist = rec.emit, rec.persist
+
+    def fragile_emit(event):
+        if (
+            event["type"] == "job"
+            and event["job"]["job_id"] == "a"
+            and event["job"]["status"] == "done"
+        ):
+            raise ValueError("unreadable job row")
+        emit(event)
+
+    def fragile_persist(j):
+        if j.id == "b" and j.status == "running":
+            raise OSError("disk full")
+        persist(j)
+
+    w = SessionWorker("t", fragile_persist, rec.done, fragile_emit, threading.Semaphore(4), 5.0)
+    a, b, c = job("a"), job("b"), job("c")
+    ran = []
+    w.submit(a, lambda progress: a.finish_done(lambda: ran.append("a")))
+    w.submit(b, lambda progress: ran.append("b"))
+    w.submit(c, lambda progress: c.finish_done(lambda: ran.append("c")))
+    for j in (a, b, c):
+        assert j.wait(10), j.id
+    assert (a.status, b.status, c.status) == ("done", "failed", "done")
+    assert b.error_code == "internal_error" and "server log" in b.error
+    assert ran == ["a", "c"]  # b's task never ran: its start could not be recorded
+    w.close(5)
+
+
 def test_slots_bound_concurrency_across_sessions():
     slots = threading.Semaphore(2)
     running, peak, lock = [0], [0], threading.Lock()

@@ -20,6 +20,7 @@ import msgspec
 import numpy as np
 import pytest
 import viser
+from test_ui_outcome import table_rows
 from viser import _messages
 
 from app.evaluate import load_case, with_element_volume
@@ -132,7 +133,7 @@ def tab(ui):
         view.session.subscribe(events.append)
         wait_for(lambda: "preop" in view.drawn, "the pre-op model")
         case = json.dumps(UP_TO_RESECTION).encode()
-        view.act("load the plan", lambda: view._load_plan("case.json", case))
+        view.act("load the plan", lambda: view._ask_load("case.json", case))
         wait_for(lambda: "resection" in view.drawn, "the loaded plan")
         assert view.painter.idle(30)
         yield view, client, notes, files, events
@@ -316,9 +317,11 @@ def test_maneuvers_progress_chart_and_table(tab):
     image = np.asarray(p.chart.image)
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
     assert image.reshape(-1, 3).std(axis=0).min() > 10  # bars, not a blank image
-    rows = [r for r in p.table.content.splitlines() if r.startswith("| left")]
-    assert len(rows) == 2  # the travelled distance, then its reach along the direction
-    shown, reach = ([float(c) for c in row.strip("|").split("|")[1:]] for row in rows)
+    tables = [table_rows(t) for t in p.table.content.split("<table")[1:]]
+    assert len(tables) == 2  # the travelled distance, then its reach along the direction
+    assert all(t[0] == ["variant", "left"] for t in tables)
+    assert [r[0] for r in tables[0][1:]] == ["preop", "postop", "7mm_x6"]
+    shown, reach = ([float(r[1]) for r in t[1:]] for t in tables)
     np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
     assert np.all(np.asarray(reach) <= np.asarray(shown) + 0.1) and min(reach) > 0
     assert p.run_maneuvers.disabled  # done: undo to run them again
@@ -384,16 +387,16 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     # undo the maneuvers and the post-op model (each asks first: they took time to compute;
     # kept once, then undone); a post-op build that fails unexpectedly
     client.click(view.panel.undo_step)
-    wait_for(lambda: view.undo_dialog is not None, "the undo's question", 30)
-    _, _, keep = view.undo_dialog
+    wait_for(lambda: view.dialog is not None, "the undo's question", 30)
+    _, _, keep = view.dialog
     client.click(keep)
     idle(view)
     assert [s["step"] for s in view.session.state()["steps"]] == steps  # kept
     for _ in range(2):
-        asked = view.undo_dialog
+        asked = view.dialog
         client.click(view.panel.undo_step)
-        wait_for(lambda asked=asked: view.undo_dialog is not asked, "the undo's question", 30)
-        _, confirm, _ = view.undo_dialog
+        wait_for(lambda asked=asked: view.dialog is not asked, "the undo's question", 30)
+        _, confirm, _ = view.dialog
         client.click(confirm)
         n = len(steps) - 1
         wait_for(lambda n=n: len(view.session.state()["steps"]) == n, "the undo", 30)
@@ -403,6 +406,8 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert view.scene.get_handle_by_name("/postop/model") is None
     assert view.scene.get_handle_by_name("/postop/sutured").visible
     assert view.panel.chart.visible is False and view.panel.table.content == ""
+    # the progress line follows the plan, not the last job ("maneuvers · done")
+    assert view.panel.progress_label.content == ("**Suture** · done · next: post-operative model")
 
     import sim.postop
 
@@ -420,6 +425,50 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert [s["step"] for s in view.session.state()["steps"]] == steps
     assert "postop" not in view.drawn and not view.panel.progress.visible
     assert not view.panel.build_postop.disabled  # it can be tried again
+    # the post-op model's words went with it (they stayed up); the suture's are back
+    words = view.panel.outcome_info.content
+    assert "fibrotic" not in words and "Sutured with" in words and "Resected" in words
+
+
+def test_loading_over_a_plan_asks_and_redraws_every_step_after_the_first_changed(tab):
+    """Load plan replaced a finished plan unasked. And a plan whose delineation differs but
+    whose later inputs are the same kept the old plan's resection and words drawn (only steps
+    whose own inputs changed were redrawn). Files that are no plan are refused in words."""
+    view, client, notes, _, _ = tab
+    idle(view)
+    notes.clear()
+    for content, words in ((b"", "not a glossplan plan file"), (b"[1]", 'no "format"')):
+        view.act("load the plan", lambda c=content: view._ask_load("x.png", c))
+        wait_for(lambda: notes, "the refusal", 30)
+        title, body = notes.pop()
+        assert title == "Cannot load the plan" and words in body and "char 0" not in body
+    steps = view.session.state()["steps"]
+    assert [s["step"] for s in steps][-1] == "suture"
+    other = json.loads(json.dumps(UP_TO_RESECTION))
+    points = other["steps"][1]["inputs"]["points_mm"]
+    other["steps"][1]["inputs"]["points_mm"] = points[::-1]  # the same area, other inputs
+    content = json.dumps(other).encode()
+    for answer in (2, 1):  # keep the plan shown, then load
+        asked = view.dialog
+        view.act("load the plan", lambda: view._ask_load("other.json", content))
+        wait_for(lambda asked=asked: view.dialog is not asked, "the load's question", 30)
+        if answer == 2:
+            client.click(view.dialog[2])
+            idle(view)
+            assert view.session.state()["steps"] == steps  # kept
+    old = view.scene.get_handle_by_name("/postop/resected/tongue")
+    client.click(view.dialog[1])
+    wait_for(lambda: "suture" not in view.drawn, "the loaded plan", 120)
+    wait_for(lambda: "resection" in view.drawn, "the loaded plan's resection", 120)
+    idle(view)
+    done = view.session.state()["steps"]
+    assert done[1]["inputs"]["points_mm"] == points[::-1]
+    assert view.drawn["delineation"] == done[1]["inputs"]
+    new = view.scene.get_handle_by_name("/postop/resected/tongue")
+    assert new is not None and new is not old  # drawn anew from the loaded plan's value
+    removed = done[-1]["summary"]["removed_volume_mm3"]
+    assert view.panel.outcome_info.content.startswith(f"Resected {removed:.0f} mm³")
+    assert "Sutured" not in view.panel.outcome_info.content and not notes
 
 
 def test_a_busy_session_and_a_failed_load_read_as_words(tab):
@@ -491,9 +540,9 @@ def test_a_bad_resection_volume_is_named_beside_its_sliders(ui, tab):
         # in its place, what the volume removes, before the surgeon resects
         shown = view.volume
         assert p.volume_info.content == volume_summary(shown)
-        cm3 = float(p.volume_info.content.split("Removes ")[1].split(" cm³")[0])
-        np.testing.assert_allclose(cm3 * 1e-6, shown.mesh().volume, atol=0.006e-6)
-        assert 0.5 < cm3 < 10 and "closure line" in p.volume_info.content
+        mm3 = float(p.volume_info.content.split("Resection volume ")[1].split(" mm³")[0])
+        np.testing.assert_allclose(mm3 * 1e-9, shown.mesh().volume, atol=0.6e-9)
+        assert 100 < mm3 < 10_000 and "closure line" in p.volume_info.content
     finally:
         client.close()
 

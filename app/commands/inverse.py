@@ -47,6 +47,10 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+FAR_MM = 30.0
+"""mm: a closest configuration this far from the target gets a word on units (a target in
+metres, 0.06,0,0.1, missed by 97 mm without one)."""
+
 MAX_TARGET_MM = 500.0
 """mm: the largest target coordinate taken (far beyond any reach: the tongue spans about
 0-120 mm in its frame; a target 1e200 mm away overflowed the objective to inf)."""
@@ -116,4 +120,9 @@ def run(args) -> int:
         + (", ".join(f"{k} {v:.3f}" for k, v in active.items()) or "none above 0.005")
         + f"\n  {result.iterations} iterations, {result.seconds:.2f} s"
     )
+    if summary["residual_mm"] > FAR_MM:
+        print(
+            f"  the target is {summary['residual_mm']:.0f} mm beyond the tip's reach: "
+            "coordinates are in mm in the model frame (the tongue spans about 0-120 mm)"
+        )
     return 0 if result.reachable else UNREACHABLE

@@ -30,8 +30,14 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+SMALLEST_SURFACE_MM = 1.0
+"""mm: a surface whose largest extent is below this is refused (one in metres read as mm
+was 0.06 mm across, and the error spoke of the element size)."""
+
+
 def load_surface_mm(path: str):
     """A closed surface from a mesh file in millimetres, returned in metres."""
+    import numpy as np
     import trimesh
 
     from sim.intersections import count_self_intersections
@@ -47,6 +53,12 @@ def load_surface_mm(path: str):
             "or OBJ)"
         ) from None
     mesh = trimesh.Trimesh(mesh.vertices * 1e-3, mesh.faces, process=True)
+    extent_mm = mesh.extents * 1e3 if len(mesh.vertices) else np.zeros(3)
+    if extent_mm.max() < SMALLEST_SURFACE_MM:  # a tongue is some 50-100 mm across
+        raise ValueError(
+            f"surface {path!r} spans only {' x '.join(f'{e:.3g}' for e in extent_mm)} mm: is it "
+            "in metres? Surfaces are read in millimetres (scale it by 1000)"
+        )
     check_closed_surface(mesh)
     crossings = count_self_intersections(mesh.vertices, mesh.faces)
     if crossings:

@@ -19,9 +19,11 @@ them.
 
 from __future__ import annotations
 
+import html
 import io
 import json
 import logging
+import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -87,6 +89,29 @@ JOB_LABELS = {"replay": "loading the plan", "restore": "restoring the plan"}
 its step."""
 
 
+CONTROL_LABELS = {
+    "apex_depth_mm": "Apex depth (mm)",
+    "halfway_scale": "Halfway scale",
+    "halfway_depth_mm": "Halfway depth (mm)",
+    "halfway_offsets_mm": "A dragged halfway vertex",
+    "force_n": "Suture pull force (N)",
+    "fibrosis_extent_mm": "Fibrosis extent (mm)",
+    "fibrosis_factor": "Fibrosis stiffness factor",
+    "element_volume_mm3": "Element size (mm³)",
+}
+"""The panel's label of each step input it sets, for messages about them."""
+
+
+def in_panel_words(message: str) -> str:
+    """A step's input message in the panel's words: "inputs of step 'resection_volume':
+    apex_depth_mm: 100.0 is greater than the maximum of 40.0" names the slider, "Apex depth
+    (mm): 100.0 is greater than the maximum of 40.0"; other messages are kept."""
+    found = re.match(r"inputs of step '\w+': (\w+)(?:/\S*)?: (.*)", message, re.DOTALL)
+    if found is None or found.group(1) not in CONTROL_LABELS:
+        return message
+    return f"{CONTROL_LABELS[found.group(1)]}: {found.group(2)}"
+
+
 def plan_code(session_id: str, token: str) -> str:
     """The code a surgeon keeps to come back to a plan (:meth:`TabView._resume`): the session
     id and its token, joined by a dot (neither contains one)."""
@@ -121,12 +146,17 @@ class TabView:
         self.volume = None
         """The selection and resection volume on show (preview or recorded), or None."""
         self.draft_error: str | None = None
-        self.undo_dialog: tuple | None = None
-        """The last confirmation dialog of an undo: (modal, confirm, keep) handles."""
+        self.dialog: tuple | None = None
+        """The last confirmation dialog (an undo, a load over a plan): (modal, confirm, keep)
+        handles."""
         self.maneuver_inputs: dict = {}
         """Inputs of the ``maneuvers`` step that "Run maneuvers" records ({}: the paper's six
         maneuvers on the post-op model and six fibrosis variants, and the planned post-op
         model's fibrosis where it is none of them: :meth:`planned_maneuver_inputs`)."""
+        self.outcomes: dict[str, str] = {}
+        """What each drawn surgical stage (:data:`POSTOP_STAGES`) says of its result; the
+        panel lists them in order, so the suture's checks stay in view beside the post-op
+        model's."""
         self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
         self._frame_faces: np.ndarray | None = None
@@ -149,9 +179,10 @@ class TabView:
             f"`{self.plan_code[i : i + 20]}`" for i in range(0, len(self.plan_code), 20)
         )
         self.panel.plan_code.content = (
-            f"This plan's code: {pieces}. It is saved as each step completes; after a reload of "
-            "the page or a restart of the planner, paste the code below to come back to it. "
-            "Keep it to yourself: it opens the plan."
+            f"This plan's code: {pieces}. It is saved as each step completes (the clicked "
+            "points and the volume's settings once you press Resect); after a reload of the "
+            "page or a restart of the planner, paste the code below to come back to it. Keep "
+            "it to yourself: it opens the plan."
         )
 
     # running things
@@ -167,9 +198,9 @@ class TabView:
                 if exc.code == "busy":  # a second click while the first one's step runs
                     self.notify(f"Cannot {what} yet", self._busy_message(), error=False)
                 else:
-                    self.notify(f"Cannot {what}", exc.message)
+                    self.notify(f"Cannot {what}", in_panel_words(exc.message))
             except ValueError as exc:
-                self.notify(f"Cannot {what}", str(exc))
+                self.notify(f"Cannot {what}", in_panel_words(str(exc)))
 
         self.painter.post(f"action-{next(self._actions)}", task)
 
@@ -189,10 +220,9 @@ class TabView:
 
     def warn(self, title: str, warnings: list[str]) -> None:
         """A notification listing what to check in a result (kept up longer than news)."""
-        if warnings:
-            self.client.add_notification(
-                title, "\n".join(warnings), color="yellow", auto_close_seconds=30.0
-            )
+        if warnings:  # sentences: the notification shows no line breaks (they ran together)
+            body = " ".join(f"{w[:1].upper()}{w[1:]}." for w in warnings)
+            self.client.add_notification(title, body, color="yellow", auto_close_seconds=30.0)
 
     def _report_error(self, exc: BaseException) -> None:
         log.error("UI task failed", exc_info=exc)
@@ -261,11 +291,13 @@ class TabView:
                 self.notify(f"{title} failed", readable_error(job))
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
-            if job["step"] == "suture":
+            streamed = job["step"] == "suture" or job["kind"] == "replay"  # suture frames
+            if streamed:
                 self._force_mm_per_n = None  # the next suture scales its arrows afresh
-            if status != "done" and job["step"] == "suture":
+            if status != "done" and streamed:  # a cancelled load's frames belong to no plan
                 self.scene.remove_by_name("/postop/suture")
                 self._show_latest_postop()
+                self._show_outcome()
         self._state = self.session.state()
         self._update_controls()
 
@@ -273,11 +305,15 @@ class TabView:
 
     def sync_plan(self) -> None:
         """Bring the scene up to the session's plan: take back the steps that were undone or
-        replaced (their inputs become the draft again), draw the new ones, refresh the
-        preview of the draft."""
+        replaced, and every drawn step after the first of them, as its value depends on the
+        ones before (a loaded plan with the same later inputs left the old plan's resection
+        and outcome drawn); their inputs become the draft again. Then draw the new ones and
+        refresh the preview of the draft."""
         self._state = self.session.state()
         done = {s["step"]: s["inputs"] for s in self._state["steps"]}
-        for name in [n for n in reversed(list(self.drawn)) if done.get(n) != self.drawn[n]]:
+        drawn = list(self.drawn)  # in plan order
+        changed = [i for i, n in enumerate(drawn) if done.get(n) != self.drawn[n]]
+        for name in reversed(drawn[changed[0] :] if changed else []):
             inputs = self.drawn.pop(name)
             DRAWERS[name].clear(self, inputs)
         new = [n for n in done if n not in self.drawn and n in DRAWERS]
@@ -288,7 +324,21 @@ class TabView:
                 self.drawn[name] = done[name]
         self._show_latest_postop()
         self.refresh_draft()
+        self._show_plan_line()
         self._update_controls()
+
+    def _show_plan_line(self) -> None:
+        """The progress line, while no job runs: the plan's last done step and the next one
+        (it kept the last job's words, e.g. "resection · done" after the resection was
+        undone, or another plan's)."""
+        state = self.state()
+        if state["busy"]:
+            return
+        done, nxt = self.done(), state["next_step"]
+        line = f"**{self.specs[done[-1]].title}** · done" if done else "no step done yet"
+        if nxt is not None:
+            line += f" · next: {self.specs[nxt].title.lower()}"
+        self.panel.progress_label.content = line
 
     def _update_controls(self) -> None:
         p = self.panel
@@ -303,11 +353,11 @@ class TabView:
             elif busy:
                 why = "wait for the running step or cancel it"
             elif b.step in done:
-                why = f"'{b.step}' is done; undo it to change it"
+                why = f"the {self.specs[b.step].title.lower()} is done; undo it to change it"
             elif b.step == "resection" and nxt in DRAFT_STEPS and self.draft_error:
                 why = self.draft_error
             elif b.step != nxt and not (b.step == "resection" and nxt in DRAFT_STEPS):
-                why = f"the next step is '{nxt}'"
+                why = f"first the {self.specs[nxt].title.lower()}" if nxt else "the plan is done"
             else:
                 why = ""
             set_enabled(button, not why, why)
@@ -378,7 +428,7 @@ class TabView:
             try:
                 volume = self.preview("resection_volume", self.volume_inputs(selection), values)
             except ValueError as exc:
-                volume_error = str(exc)
+                volume_error = in_panel_words(str(exc))
         self.selection, self.volume = selection, volume
         self._set_draft_error(error, volume_error)
         self._draw_selection()
@@ -638,18 +688,35 @@ class TabView:
                 visible=p.show_fe_mesh.value,
             )
             self._apply_opacity()
-        p.outcome_info.content = (
+        self._show_outcome(
+            "resection",
             f"Resected {resection.removed_volume / MM**3:.0f} mm³ of "
             f"{resection.original_volume / MM**3:.0f} mm³; new FE mesh "
-            f"{vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm."
+            f"{vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm.",
         )
         if p.view_mode.value == "pre-op":
             p.view_mode.value = "side by side"
             self._apply_view_mode()
 
     def clear_resection(self, inputs: dict) -> None:
+        """Undone: nothing is left to show beside the pre-op model, so the view goes back to
+        it (an empty right half stayed in the side-by-side view)."""
         self.scene.remove_by_name("/postop/resected")
-        self.panel.outcome_info.content = ""
+        self._show_outcome("resection", None)
+        if self.panel.view_mode.value != "pre-op":
+            self.panel.view_mode.value = "pre-op"
+            self._apply_view_mode()
+
+    def _show_outcome(self, stage: str | None = None, text: str | None = None) -> None:
+        """Record what ``stage`` says of its result (None: it is taken back), then show every
+        drawn stage's words in plan order."""
+        if stage is not None:
+            if text is None:
+                self.outcomes.pop(stage, None)
+            else:
+                self.outcomes[stage] = text
+        shown = [self.outcomes[n] for n in POSTOP_STAGES if n in self.outcomes]
+        self.panel.outcome_info.content = "\n\n".join(shown)
 
     def _draw_frame(self, frame: dict) -> None:
         """One streamed suturing frame (paper Figure 6): the deforming surface, each point
@@ -698,7 +765,10 @@ class TabView:
                     thickness=3.0,
                     thickness_units="screen",
                 )
-        self.panel.outcome_info.content = suture_status(frame)
+        resected = self.outcomes.get("resection")
+        self.panel.outcome_info.content = "\n\n".join(
+            t for t in (resected, suture_status(frame)) if t
+        )
 
     def draw_suture(self, result, inputs: dict) -> None:
         """The sutured surface; the pull-force slider shows the recorded force (a loaded
@@ -714,15 +784,20 @@ class TabView:
             draw.draw_surface(self.scene, "/postop/sutured/tongue", result.vertices, result.faces)
             self._apply_opacity()
         warnings = suture_warnings(result)
-        p.outcome_info.content = (
-            f"Sutured with {result.knot_count} knots; largest gap before closing "
-            f"{result.max_gap_m / MM:.2f} mm; closed volume {result.volume / MM**3:.0f} mm³."
-        ) + "".join(f"\n\n**Check:** {w}." for w in warnings)
+        self._show_outcome(
+            "suture",
+            (
+                f"Sutured with {result.knot_count} knots; largest gap before closing "
+                f"{result.max_gap_m / MM:.2f} mm; closed volume {result.volume / MM**3:.0f} mm³."
+            )
+            + "".join(f"\n\n**Check:** {w}." for w in warnings),
+        )
         self.warn("Check the suture", warnings)
 
     def clear_suture(self, inputs: dict) -> None:
         self.scene.remove_by_name("/postop/sutured")
         self.scene.remove_by_name("/postop/suture")
+        self._show_outcome("suture", None)
 
     def draw_postop(self, model, inputs: dict) -> None:
         """The post-op model: its surface, its fibrotic elements as grey cubes (paper
@@ -754,14 +829,16 @@ class TabView:
                 visible=p.show_fe_mesh.value,
             )
             self._apply_opacity()
-        p.outcome_info.content = (
+        self._show_outcome(
+            "postop",
             f"Post-op model: {vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm, "
             f"{model.fibrosis_count} fibrotic (grey: within {model.fibrosis_extent / MM:g} mm "
-            f"of the wound, stiffness × {model.fibrosis_factor:g})."
+            f"of the wound, stiffness × {model.fibrosis_factor:g}).",
         )
 
     def clear_postop(self, inputs: dict) -> None:
         self.scene.remove_by_name("/postop/model")
+        self._show_outcome("postop", None)
 
     def draw_maneuvers(self, result, inputs: dict) -> None:
         from app.report import travel_chart_png
@@ -771,14 +848,17 @@ class TabView:
         p.chart.image = png_pixels(travel_chart_png(distances))
         p.chart.visible = True
         warnings = maneuver_warnings(result)
-        p.table.content = "\n\n".join(
+        p.table.content = "".join(
             [
-                "*postop*: the post-op model without fibrosis; *7mm_x6*: with fibrosis 7 mm "
-                "around the wound, 6 times as stiff (the paper's six variants, and the planned "
-                "one where it is another).",
+                '<p style="font-size:0.8em"><i>postop</i>: the post-op model without fibrosis; '
+                "<i>7mm_x6</i>: with fibrosis 7 mm around the wound, 6 times as stiff (the "
+                "paper's six variants, and the planned one where it is another).</p>",
                 travel_table(distances),
                 travel_table(result.reach_mm(), "Reach along the maneuver's direction, mm"),
-                *(f"**Check:** {w}." for w in warnings),
+                *(
+                    f'<p style="font-size:0.8em"><b>Check:</b> {html.escape(w)}.</p>'
+                    for w in warnings
+                ),
             ]
         )
         self.warn("Check the maneuvers", warnings)
@@ -943,7 +1023,7 @@ class TabView:
         @p.load_plan.on_upload
         def _(_event) -> None:
             upload = p.load_plan.value
-            self.act("load the plan", lambda: self._load_plan(upload.name, upload.content))
+            self.act("load the plan", lambda: self._ask_load(upload.name, upload.content))
 
         @p.download_meshes.on_click
         def _(event) -> None:
@@ -964,21 +1044,30 @@ class TabView:
         if not spec.heavy:
             self.session.undo()
             return
+        self._ask(
+            f"Undo the {spec.title.lower()}?",
+            f"This takes the {spec.title.lower()} and its results out of the saved plan; "
+            "computing them again takes time. Save the plan file first to keep a copy.",
+            ("Undo it", "Keep it"),
+            "undo",
+            self.session.undo,
+        )
+
+    def _ask(self, title: str, text: str, answers: tuple[str, str], what: str, fn) -> None:
+        """A dialog: ``answers[0]`` (red) runs ``fn`` as :meth:`act` does (``what`` names it),
+        ``answers[1]`` closes it and changes nothing."""
         gui = self.client.gui
-        modal = gui.add_modal(f"Undo the {spec.title.lower()}?")
+        modal = gui.add_modal(title)
         with modal:
-            gui.add_markdown(
-                f"This takes the {spec.title.lower()} and its results out of the saved plan; "
-                "computing them again takes time. Save the plan file first to keep a copy."
-            )
-            confirm = gui.add_button("Undo it", color="red")
-            keep = gui.add_button("Keep it")
-        self.undo_dialog = (modal, confirm, keep)
+            gui.add_markdown(text)
+            confirm = gui.add_button(answers[0], color="red")
+            keep = gui.add_button(answers[1])
+        self.dialog = (modal, confirm, keep)
 
         @confirm.on_click
         def _(_event) -> None:
             modal.close()
-            self.act("undo", self.session.undo)
+            self.act(what, fn)
 
         @keep.on_click
         def _(_event) -> None:
@@ -1121,12 +1210,21 @@ class TabView:
         data = json.dumps(self.session.plan(), indent=2).encode()
         client.send_file_download("glossplan-plan.json", data, save_immediately=True)
 
-    def _load_plan(self, name: str, content: bytes) -> None:
-        try:
-            case = json.loads(content.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{name} is not a JSON case file: {exc}") from None
-        self.session.replay(case)
+    def _ask_load(self, name: str, content: bytes) -> None:
+        """Load the plan file; over a plan with steps beyond the pre-op model, only once the
+        surgeon confirms it (it replaced a finished plan, maneuvers and all, unasked)."""
+        case = read_plan_file(name, content)
+        if not [n for n in self.done() if n != "preop"]:
+            self.session.replay(case)
+            return
+        self._ask(
+            f"Load {name}?",
+            "The plan shown is replaced by the loaded one. It stays saved under its plan code "
+            "(Come back to a plan); save the plan file first to keep a copy of it as a file.",
+            ("Load it", "Keep the plan shown"),
+            "load the plan",
+            lambda: self.session.replay(case),
+        )
 
     def _download_meshes(self, client: viser.ClientHandle) -> None:
         buf = io.BytesIO()
@@ -1147,9 +1245,9 @@ class TabView:
             if "maneuvers" in self.done():
                 from app.evaluate import session_report
 
-                results, html = session_report(self.session)
+                results, report = session_report(self.session)
                 z.writestr("results.json", json.dumps(results, indent=2))
-                z.writestr("report.html", html)
+                z.writestr("report.html", report)
         client.send_file_download("glossplan-results.zip", buf.getvalue(), save_immediately=True)
 
 
@@ -1207,16 +1305,42 @@ def travel_table(
     distances: dict[str, dict[str, float]],
     title: str = "Travelled distance of the tongue tip, mm",
 ) -> str:
-    """A markdown table of the travelled distance (or another value, mm) per maneuver (rows)
-    and model variant (columns)."""
+    """An HTML table of the travelled distance (or another value, mm) per model variant (rows)
+    and maneuver (columns), in a box that scrolls sideways where the panel is too narrow
+    (nine variants as columns ran out of it, the stiffest fibrosis hidden)."""
+    maneuvers = list(distances)
     variants = list(next(iter(distances.values()))) if distances else []
-    head = "| maneuver | " + " | ".join(variants) + " |"
-    rule = "|---" * (len(variants) + 1) + "|"
-    rows = [
-        f"| {m} | " + " | ".join(f"{d[v]:.1f}" for v in variants) + " |"
-        for m, d in distances.items()
-    ]
-    return "\n".join([title, "", head, rule, *rows])
+    cell = 'style="padding:1px 5px;text-align:right"'
+    head = "".join(f"<th {cell}>{html.escape(m)}</th>" for m in maneuvers)
+    rows = "".join(
+        f'<tr><th style="padding:1px 5px;text-align:left">{html.escape(v)}</th>'
+        + "".join(f"<td {cell}>{distances[m][v]:.1f}</td>" for m in maneuvers)
+        + "</tr>"
+        for v in variants
+    )
+    return (
+        f'<div style="font-size:0.8em"><b>{html.escape(title)}</b>'
+        '<div style="overflow-x:auto"><table style="border-collapse:collapse;white-space:nowrap">'
+        f'<tr><th style="padding:1px 5px;text-align:left">variant</th>{head}</tr>{rows}'
+        "</table></div></div>"
+    )
+
+
+def read_plan_file(name: str, content: bytes) -> dict:
+    """The case a plan file holds, parsed; a file that is not one is refused in words (an
+    image or an empty file gave "Expecting value: line 1 column 1 (char 0)")."""
+    try:
+        case = json.loads(content.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise ValueError(
+            f"{name} is not a glossplan plan file (one is JSON, saved by Save plan)"
+        ) from None
+    if not isinstance(case, dict) or "format" not in case:
+        raise ValueError(
+            f'{name} is not a glossplan plan file: it has no "format" entry (a plan file is '
+            "saved by Save plan)"
+        )
+    return case
 
 
 def png_pixels(png: bytes) -> np.ndarray:

@@ -83,7 +83,7 @@ class Panel:
     fibrosis_stiffness: viser.GuiDropdownHandle
     run_maneuvers: viser.GuiButtonHandle
     chart: viser.GuiImageHandle
-    table: viser.GuiMarkdownHandle
+    table: viser.GuiHtmlHandle
     outcome_info: viser.GuiMarkdownHandle
     save_plan: viser.GuiButtonHandle
     load_plan: viser.GuiUploadButtonHandle
@@ -95,12 +95,14 @@ class Panel:
 
 
 def volume_summary(volume) -> str:
-    """What the draft or recorded resection volume removes, for the Resection volume folder:
-    its volume in cm³ and the closure line's length and the area's width across it, mm."""
+    """The draft or recorded resection volume's size, for the Resection volume folder: its
+    own volume in mm³ (it rises a little above the surface, so Resect removes somewhat
+    less: the part inside the tongue, which Resect reports) and the closure line's length
+    and the area's width across it, mm."""
     c = volume.closure
     return (
-        f"Removes {volume.volume * 1e6:.2f} cm³ · closure line {c.length * 1e3:.0f} mm, "
-        f"area {c.width * 1e3:.0f} mm across it"
+        f"Resection volume {volume.volume / 1e-9:.0f} mm³ (Resect removes its part inside the "
+        f"tongue) · closure line {c.length * 1e3:.0f} mm, area {c.width * 1e3:.0f} mm across it"
     )
 
 
@@ -208,7 +210,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
     with gui.add_folder("Outcome"):
         run_maneuvers = gui.add_button("Run maneuvers", icon=viser.Icon.PLAYER_PLAY)
         chart = gui.add_image(np.full((8, 8, 3), 255, np.uint8), visible=False)
-        table = gui.add_markdown("")
+        table = gui.add_html("")
 
     with gui.add_folder("Plan file", expand_by_default=False):
         save_plan = gui.add_button("Save plan", icon=viser.Icon.DEVICE_FLOPPY)
