@@ -102,10 +102,9 @@ def test_ray_hit_finds_the_near_face_of_a_box():
     assert scene.ray_hit(box, (-50.0, 30.0, 0.0), (1.0, 0.0, 0.0)) is None
 
 
-def _check_view(position, look_at, centre):
-    """The camera looks along -VIEW_DIRECTION at a point beside ``centre``: moved right
-    (horizontally, across the view) by PANEL_SHIFT of the camera distance."""
-    d = scene.VIEW_DIRECTION
+def _check_view(position, look_at, centre, d=scene.VIEW_DIRECTION):
+    """The camera looks along -d at a point beside ``centre``: moved right (horizontally,
+    across the view) by PANEL_SHIFT of the camera distance."""
     right = np.cross(-d, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
     distance = np.linalg.norm(position - look_at)
@@ -132,3 +131,23 @@ def test_view_frames_the_box_from_the_front_left():
     _check_view(position, look_at, np.array([90.0, 0.0, 80.0]))
     assert np.linalg.norm(position - look_at) > 0.5 * np.linalg.norm((bounds[1] - bounds[0]) * 1e3)
     assert position[0] < 90.0 and position[1] < 0  # in front (tip side), on the left
+
+
+def test_every_offered_view_frames_the_box_with_the_copy_to_its_right():
+    """The panel's Look from: the right side (a right lateral tumour) is seen from the
+    front-right, the mirror image of the default view."""
+    from app.ui.panel import LOOK_FROM
+
+    assert tuple(scene.VIEWS) == LOOK_FROM
+    bounds = np.array([[0.05, -0.03, 0.05], [0.13, 0.03, 0.11]])
+    centre = np.array([90.0, 0.0, 80.0])
+    for name, d in scene.VIEWS.items():
+        np.testing.assert_allclose(np.linalg.norm(d), 1.0)
+        _check_view(*scene.view_of(bounds, direction=d), centre, d)
+        offset = scene.beside_offset(bounds, d)
+        right = np.cross(-d, [0.0, 0.0, 1.0])
+        assert abs(offset[2]) < 1e-9 and offset @ right > 0, name
+        _check_view(*scene.view_of(bounds, offset, d), centre + 0.5 * offset, d)
+    left, right_view = scene.VIEWS["front-left"], scene.VIEWS["front-right"]
+    np.testing.assert_allclose(right_view, left * [1, -1, 1])
+    assert scene.view_of(bounds, direction=right_view)[0][1] > 0  # on the right (y > 0)

@@ -271,13 +271,21 @@ def test_postop_model_with_grey_fibrosis_and_views(tab):
     pre, post = view.scene.get_handle_by_name("/preop"), view.scene.get_handle_by_name("/postop")
     assert p.view_mode.value == "side by side"
     assert pre.visible and post.visible
-    np.testing.assert_allclose(post.position, view.beside)
-    # the offset keeps the two tongues apart
+    # the offset keeps the two tongues apart, to the right in each view
     bounds = draw.to_mm(vm.surface_vertices)
     preop_bounds = draw.to_mm(view.session.value("preop").surface.vertices)
-    shifted = bounds + view.beside
-    right = view.beside / np.linalg.norm(view.beside)
-    assert (shifted @ right).min() > (preop_bounds @ right).max()
+    for side in ("front-right", "front", "above", "front-left"):
+        client.set(p.look_from, side)
+        right = np.cross(-draw.VIEWS[side], [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+
+        def across(right=right):  # the copy stands across this view
+            return np.allclose(np.cross(post.position, right), 0.0, atol=1e-9)
+
+        wait_for(across, f"the copy placed for the view from the {side}", 10)
+        idle(view)
+        beside = np.asarray(post.position)
+        assert ((bounds + beside) @ right).min() > (preop_bounds @ right).max(), side
     client.set(p.view_mode, "post-op")
     wait_for(lambda: not pre.visible, "pre-op hidden", 10)
     idle(view)

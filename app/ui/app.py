@@ -126,8 +126,6 @@ class TabView:
         self.manager = manager
         self.scene = client.scene
         self.specs = {s.name: s for s in manager.steps}
-        self.beside = draw.beside_offset(load_palate().bounds)
-        """Offset (mm) of the post-op frame in the side-by-side view (clear of the palate)."""
         self.frame_bounds = load_palate().bounds
         """(2, 3) m: the box the camera frames (the pre-op tongue once it is drawn)."""
         self.painter = Painter(str(client.client_id), self._report_error)
@@ -961,6 +959,7 @@ class TabView:
             )
 
         p.view_mode.on_update(lambda _e: self.painter.post("view", self._apply_view_mode))
+        p.look_from.on_update(lambda _e: self.painter.post("view", self._apply_view_mode))
         p.tongue_opacity.on_update(lambda _e: self._apply_opacity())
 
         @p.element_volume.on_update
@@ -1137,16 +1136,20 @@ class TabView:
                 handle.opacity = None if value >= 1.0 else value
 
     def _apply_view_mode(self) -> None:
+        """Show the chosen models from the chosen side; side by side, the post-op frame
+        stands to the right of the pre-op one in that view (clear of the palate)."""
         mode = self.panel.view_mode.value
+        direction = draw.VIEWS[self.panel.look_from.value]
+        beside = draw.beside_offset(load_palate().bounds, direction)
         pre = self.scene.get_handle_by_name("/preop")
         plan = self.scene.get_handle_by_name("/plan")
         post = self.scene.get_handle_by_name("/postop")
         with self.client.atomic():
             pre.visible = plan.visible = mode != "post-op"
             post.visible = mode != "pre-op"
-            post.position = self.beside if mode == "side by side" else (0.0, 0.0, 0.0)
+            post.position = beside if mode == "side by side" else (0.0, 0.0, 0.0)
             position, look_at = draw.view_of(
-                self.frame_bounds, self.beside if mode == "side by side" else None
+                self.frame_bounds, beside if mode == "side by side" else None, direction
             )
             self.client.camera.position = position
             self.client.camera.look_at = look_at

@@ -13,6 +13,8 @@ import viser
 from app.ui.muscle_glyphs import GROUP_COLOURS
 
 VIEW_MODES = ("pre-op", "post-op", "side by side")
+LOOK_FROM = ("front-left", "front-right", "front", "above")
+"""The camera views the panel offers (:data:`app.ui.scene.VIEWS`), the default first."""
 
 
 ELEMENT_VOLUMES_MM3 = ("16", "39", "141")
@@ -61,6 +63,7 @@ class Panel:
     show_palate: viser.GuiCheckboxHandle
     show_muscles: viser.GuiCheckboxHandle
     view_mode: viser.GuiDropdownHandle
+    look_from: viser.GuiDropdownHandle
     muscle_groups: dict[str, viser.GuiCheckboxHandle]
     delineation_info: viser.GuiMarkdownHandle
     volume_info: viser.GuiMarkdownHandle
@@ -144,6 +147,12 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         show_palate = gui.add_checkbox("Palate", True)
         show_muscles = gui.add_checkbox("Muscle directions", False)
         view_mode = gui.add_dropdown("Show", VIEW_MODES, initial_value="pre-op")
+        look_from = gui.add_dropdown(
+            "Look from",
+            LOOK_FROM,
+            initial_value=LOOK_FROM[0],
+            hint="where the camera looks from (drag in the scene to turn it further)",
+        )
         element_volume = gui.add_dropdown(
             "FE element (mm³)",
             ELEMENT_VOLUMES_MM3,
@@ -234,6 +243,7 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
         show_palate=show_palate,
         show_muscles=show_muscles,
         view_mode=view_mode,
+        look_from=look_from,
         muscle_groups=muscle_groups,
         delineation_info=delineation_info,
         volume_info=volume_info,

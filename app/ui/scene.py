@@ -302,6 +302,15 @@ def ray_hit(surface: trimesh.Trimesh, origin_mm, direction) -> tuple[np.ndarray,
 VIEW_DIRECTION = np.array([-0.55, -0.75, 0.37]) / np.linalg.norm([-0.55, -0.75, 0.37])
 """From the scene centre towards the default camera: front-left and above."""
 
+VIEWS = {
+    "front-left": VIEW_DIRECTION,
+    "front-right": VIEW_DIRECTION * [1.0, -1.0, 1.0],  # the mirror view: the right side
+    "front": np.array([-1.0, 0.0, 0.3]) / np.linalg.norm([-1.0, 0.0, 0.3]),
+    "above": np.array([-0.35, 0.0, 1.0]) / np.linalg.norm([-0.35, 0.0, 1.0]),
+}
+"""Directions from the scene centre towards the camera that the panel offers ("Look from"):
+a tumour on the right lateral border is seen from the front-right."""
+
 
 PANEL_SHIFT = 0.2
 """The control panel floats over the right of the canvas: views are moved right by this
@@ -309,11 +318,14 @@ fraction of the camera distance, so what they frame sits in the free part on the
 
 
 def view_of(
-    bounds_m: np.ndarray, beside_mm: np.ndarray | None = None
+    bounds_m: np.ndarray,
+    beside_mm: np.ndarray | None = None,
+    direction: np.ndarray = VIEW_DIRECTION,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(camera position, look-at point) in mm that frame a box (2, 3) m, and its copy moved
-    by ``beside_mm`` (3,) if given, from :data:`VIEW_DIRECTION`: the tongue tip (small x)
-    faces the viewer, the left side (y < 0) is visible."""
+    by ``beside_mm`` (3,) if given, from ``direction`` (unit, from the box towards the
+    camera; default :data:`VIEW_DIRECTION`: the tongue tip (small x) faces the viewer, the
+    left side (y < 0) is visible)."""
     lo, hi = to_mm(bounds_m).astype(float)
     centre = 0.5 * (lo + hi)
     size = float(np.linalg.norm(hi - lo))
@@ -321,19 +333,20 @@ def view_of(
     if beside_mm is not None:
         centre = centre + 0.5 * np.asarray(beside_mm, dtype=float)
         distance = 0.68 * (size + float(np.linalg.norm(beside_mm)))
-    look_at = centre + PANEL_SHIFT * distance * _view_right()
-    return look_at + distance * VIEW_DIRECTION, look_at
+    look_at = centre + PANEL_SHIFT * distance * _view_right(direction)
+    return look_at + distance * np.asarray(direction), look_at
 
 
-def _view_right() -> np.ndarray:
-    right = np.cross(-VIEW_DIRECTION, [0.0, 0.0, 1.0])
+def _view_right(direction: np.ndarray = VIEW_DIRECTION) -> np.ndarray:
+    right = np.cross(-np.asarray(direction), [0.0, 0.0, 1.0])
     return right / np.linalg.norm(right)
 
 
-def beside_offset(bounds_m: np.ndarray) -> np.ndarray:
+def beside_offset(bounds_m: np.ndarray, direction: np.ndarray = VIEW_DIRECTION) -> np.ndarray:
     """(3,) mm: where to move a second copy of a box (2, 3) m so that it stands to the right
-    of the first in the default view, a little apart (horizontal, across the view)."""
-    right = _view_right()
+    of the first in the view from ``direction``, a little apart (horizontal, across the
+    view)."""
+    right = _view_right(direction)
     extent = float(np.abs(to_mm(bounds_m[1] - bounds_m[0])) @ np.abs(right))  # box width
     return 1.15 * extent * right
 
