@@ -53,14 +53,19 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def travel_chart_png(maneuvers: Mapping[str, Mapping[str, float]]) -> bytes:
+def travel_chart_png(
+    maneuvers: Mapping[str, Mapping[str, float]],
+    figsize: tuple[float, float] = (9, 4.2),
+    legend_columns: int = 4,
+) -> bytes:
     """Grouped bar chart of the tip's travelled distance (mm) per maneuver and model variant
-    (the paper's Figure 10)."""
+    (the paper's Figure 10); ``figsize`` in inches (the report's default; the UI's panel
+    takes a narrower one, so that its words stay readable at the panel's width)."""
     from matplotlib import colormaps
 
     names = list(maneuvers)
     variants = list(next(iter(maneuvers.values()))) if names else []
-    fig = _figure(figsize=(9, 4.2))
+    fig = _figure(figsize=figsize)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(len(variants), 1)
     cmap = colormaps["viridis"]
@@ -77,7 +82,7 @@ def travel_chart_png(maneuvers: Mapping[str, Mapping[str, float]]) -> bytes:
     ax.set_xticks(np.arange(len(names)), names)
     ax.set_ylabel("tongue-tip travelled distance (mm)")
     ax.set_title("Predicted mobility per maneuver and model variant")
-    ax.legend(fontsize=8, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    ax.legend(fontsize=9, ncol=legend_columns, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     ax.grid(axis="y", alpha=0.3)
     return _png(fig)
 

@@ -843,7 +843,7 @@ class TabView:
 
         p = self.panel
         distances = result.distances_mm()
-        p.chart.image = png_pixels(travel_chart_png(distances))
+        p.chart.image = png_pixels(travel_chart_png(distances, figsize=(5, 4.6), legend_columns=3))
         p.chart.visible = True
         warnings = maneuver_warnings(result)
         p.table.content = "".join(
