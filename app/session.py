@@ -411,8 +411,13 @@ class Session:
         return {
             "format": CASE_FORMAT,
             "version": CASE_VERSION,
-            "steps": [{"step": r.name, "inputs": r.inputs} for r in records],
+            "steps": [{"step": r.name, "inputs": self._recorded(r)} for r in records],
         }
+
+    def _recorded(self, record) -> dict:
+        """A record's inputs as computed (:meth:`app.steps.spec.StepSpec.recorded`)."""
+        spec = self._spec_by_name.get(record.name)
+        return record.inputs if spec is None else spec.recorded(record.inputs)
 
     def jobs(self) -> list[dict]:
         """Every job of this session, oldest first (this process's live view where there

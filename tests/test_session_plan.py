@@ -254,6 +254,34 @@ def test_a_suture_recorded_before_the_relief_of_gravity_replays_as_it_was_comput
     assert not suture_step.params_of(old).unload_gravity
 
 
+def test_the_plan_file_of_such_a_suture_says_how_it_was_computed(tmp_path):
+    """Its plan file left unload_gravity out, so loading it again filled in today's default
+    (true) and the suture was recomputed by another method than the one saved."""
+    from app.steps import suture as suture_step
+    from app.store import StepRecord
+
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    try:
+        session_id, token = m.create()
+        new = suture_step.STEP.normalize({})
+        old = {k: v for k, v in new.items() if k != "unload_gravity"}  # as saved before
+        records = [
+            StepRecord("preop", {"element_volume_mm3": 141.0}, {}),
+            StepRecord("suture", old, {}),
+        ]
+        store.replace_plan(session_id, records, "old-job")
+        m.close()
+        m = SessionManager(store)  # the session as a later start of the planner reads it
+        plan = m.get(session_id, token).plan()
+        assert plan["steps"][1]["inputs"] == {**old, "unload_gravity": False}
+        assert plan["steps"][0]["inputs"] == {"element_volume_mm3": 141.0}
+        assert store.steps(session_id)[1].inputs == old  # the saved record itself is kept
+    finally:
+        m.close()
+        store.close()
+
+
 def test_waiting_inside_an_event_callback_is_refused_not_deadlocked(manager):
     s = new_session(manager)
     errors = []

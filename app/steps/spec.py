@@ -61,6 +61,14 @@ class StepSpec:
     summarize: Callable[[Any], dict]
     artifacts: tuple[Artifact, ...] = ()
     check: Callable[[dict], None] | None = None
+    as_computed: Callable[[dict], dict] | None = None
+    """Recorded inputs with the values they were computed with filled in for inputs added
+    since, whose default differs from what was done before them (None: nothing to fill)."""
+
+    def recorded(self, inputs: dict) -> dict:
+        """A record's inputs as they were computed (:attr:`as_computed`), e.g. for a plan file
+        that is to replay as it was."""
+        return inputs if self.as_computed is None else self.as_computed(inputs)
 
     def artifact(self, name: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.name == name), None)

@@ -77,8 +77,15 @@ FORCE_DECIMALS = 6
 """Frame forces are sent in N rounded to this many decimals (1 uN)."""
 
 
+def as_computed(inputs: dict) -> dict:
+    """Recorded inputs as computed: a plan recorded before ``unload_gravity`` existed was
+    sutured by the paper's method (false), though the input's default is now true."""
+    return {"unload_gravity": False, **inputs}
+
+
 def params_of(inputs: dict):
     """The :class:`sim.suture.stream.SutureParams` (SI) of recorded inputs."""
+    inputs = as_computed(inputs)
     return replace(
         _DEFAULTS,
         force_magnitude=float(inputs["force_n"]),
@@ -86,8 +93,7 @@ def params_of(inputs: dict):
         pull_steps=int(inputs["pull_steps"]),
         target_tolerance=inputs["target_tolerance_mm"] * MM,
         settle_seconds=float(inputs["settle_seconds"]),
-        # a plan recorded before this input existed was sutured by the paper's method
-        unload_gravity=bool(inputs.get("unload_gravity", False)),
+        unload_gravity=bool(inputs["unload_gravity"]),
     )
 
 
@@ -209,6 +215,7 @@ STEP = StepSpec(
     input_schema=INPUT_SCHEMA,
     compute=compute,
     summarize=summarize,
+    as_computed=as_computed,
     artifacts=(
         Artifact(
             "surface",
