@@ -454,8 +454,8 @@ class TabView:
         self._update_controls()
 
     def _show_volume(self, message: str | None = None) -> None:
-        """The Resection volume folder's line: what is wrong with the draft volume, else what
-        the shown volume removes (nothing without one)."""
+        """The Resection volume folder's line: what is wrong with the draft volume, else the
+        shown volume's size (nothing without one)."""
         if message:
             text = f"⚠ {message}"
         else:
