@@ -513,6 +513,15 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
         "was kept."
     )
     assert "loading the plan" in view.panel.progress_label.content
+    # a running step's own name is said once ("suture · suture: pulling, step 2")
+    running = {**failed, "kind": "step", "step": "suture", "status": "running", "error": None}
+    running.update(progress=0.3, message="suture: pulling, step 2", error_code=None)
+    view.act("show the job", lambda: view._show_job(running))
+    idle(view)
+    assert view.panel.progress_label.content == "**suture** · pulling, step 2"
+    view.act("show the job", lambda: view._show_job({**running, "status": "done"}))
+    idle(view)
+    assert not view.panel.progress.visible
 
 
 def test_a_bad_resection_volume_is_named_beside_its_sliders(ui, tab):

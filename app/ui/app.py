@@ -274,7 +274,10 @@ class TabView:
         if status in ("queued", "running"):
             p.progress.visible = True
             p.progress.value = 100.0 * float(job["progress"])
-            p.progress_label.content = f"**{label}** · {job['message'] or status}"
+            said = job["message"] or status
+            if job["kind"] == "step" and said.startswith(f"{job['step']}: "):  # said once
+                said = said[len(job["step"]) + 2 :]
+            p.progress_label.content = f"**{label}** · {said}"
         else:
             p.progress.visible = False
             p.progress_label.content = f"**{label}** · {status}"
