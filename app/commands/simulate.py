@@ -19,6 +19,10 @@ import numpy as np
 from app.commands.outputs import output_file
 from app.commands.values import element_volume_mm3
 
+MIN_BULK_MODULUS = 4.0 / 3.0 * 1037.0
+"""Smallest ``--bulk-modulus``, Pa: 2/3 of the tongue's small-strain shear modulus 2 C10,
+Poisson's ratio 0 (below it the tissue would be auxetic: 1e-300 Pa "converged" with the
+tongue 36 % smaller)."""
 MAX_BULK_MODULUS = 1e10
 """Largest ``--bulk-modulus``, Pa: 10^7 times the tongue's shear coefficient C10 = 1037 Pa
 (the solver is verified to 10^5 times; far beyond, the tangent is singular in floating
@@ -137,9 +141,12 @@ def check_arguments(args) -> None:
     parse_muscles(args.muscle)
     if args.model == "voxel":
         element_volume_mm3(args.element_volume)
-    if args.bulk_modulus is not None and not (0 < args.bulk_modulus <= MAX_BULK_MODULUS):
+    if args.bulk_modulus is not None and not (
+        MIN_BULK_MODULUS <= args.bulk_modulus <= MAX_BULK_MODULUS
+    ):
         raise ValueError(
-            f"--bulk-modulus must be in (0, {MAX_BULK_MODULUS:g}] Pa, got {args.bulk_modulus} Pa"
+            f"--bulk-modulus must be in [{MIN_BULK_MODULUS:.0f}, {MAX_BULK_MODULUS:g}] Pa "
+            f"(from Poisson's ratio 0 to nearly incompressible), got {args.bulk_modulus} Pa"
         )
     if args.dynamic is not None and not (0 < args.dynamic <= MAX_DYNAMIC_S):
         raise ValueError(
