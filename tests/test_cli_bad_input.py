@@ -203,6 +203,21 @@ def test_element_volume_outside_the_planners_range_is_refused(capsys, tmp_path, 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["element-size", "--element-volumes", "141", "141"], "--element-volumes names 141 twice"),
+        (["element-size", "--groups", "GGP,GGP"], "--groups names GGP twice"),
+        (["reference-comparison", "--groups", "SL,GGP,SL"], "--groups names SL twice"),
+    ],
+)
+def test_studies_refuse_a_size_or_group_named_twice(capsys, tmp_path, argv, words):
+    """A size twice gave a duplicate column; a group twice failed with "two tasks share the
+    key 'GGP'" after the output folder was made."""
+    refused(capsys, ["study", *argv, "--out", str(tmp_path / "o")], words)
+    assert not (tmp_path / "o").exists()
+
+
 def test_element_size_study_refuses_a_size_outside_the_range(capsys, tmp_path):
     argv = ["study", "element-size", "--element-volumes", "16", "5000", "--out", str(tmp_path)]
     refused(capsys, argv, "--element-volumes must be between 1 and 1000 mm^3")
