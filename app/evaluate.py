@@ -105,7 +105,7 @@ def load_case(path: str | Path) -> dict:
     """A case file as a dict; ``ValueError`` naming the problem if it is not JSON."""
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(path.read_text(encoding="utf-8-sig"))  # a BOM (Windows editors)
     except FileNotFoundError:
         raise FileNotFoundError(f"no case file {str(path)!r}") from None
     except OSError as exc:  # a folder, no permission

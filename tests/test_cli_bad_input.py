@@ -63,6 +63,15 @@ def test_evaluate_refuses_a_case_nested_too_deeply(capsys, tmp_path, depth):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_case_file_with_a_byte_order_mark_is_read(tmp_path):
+    """Windows editors save UTF-8 with a BOM; such a case was refused as not JSON."""
+    from app.evaluate import load_case
+
+    path = tmp_path / "bom.json"
+    path.write_bytes(b"\xef\xbb\xbf" + Path(PATIENT).read_bytes())
+    assert load_case(path) == json.loads(Path(PATIENT).read_text())
+
+
 def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):
     refused(capsys, ["evaluate", str(tmp_path), "--out", str(tmp_path / "o")], "case file")
 

@@ -60,6 +60,7 @@ def test_a_file_that_is_no_plan_is_refused_in_words():
         read_plan_file("x.json", b'{"steps": []}')
     case = {"format": "glossplan-case", "version": 1, "steps": []}
     assert read_plan_file("x.json", json.dumps(case).encode()) == case
+    assert read_plan_file("x.json", b"\xef\xbb\xbf" + json.dumps(case).encode()) == case
 
 
 def test_step_input_messages_name_the_panels_controls():

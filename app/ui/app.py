@@ -1336,7 +1336,7 @@ def read_plan_file(name: str, content: bytes) -> dict:
     """The case a plan file holds, parsed; a file that is not one is refused in words (an
     image or an empty file gave "Expecting value: line 1 column 1 (char 0)")."""
     try:
-        case = json.loads(content.decode("utf-8"))
+        case = json.loads(content.decode("utf-8-sig"))  # a BOM (Windows editors) is fine
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         raise ValueError(
             f"{name} is not a glossplan plan file (one is JSON, saved by Save plan)"
