@@ -11,6 +11,17 @@ import sys
 from app import __version__
 from app.commands import COMMANDS
 
+MAX_MESSAGE_CHARS = 500
+"""Longest error message printed whole: one that echoes a huge input (a case nested 500
+deep printed 1,117 characters of brackets) is cut."""
+
+
+def cut(message: str) -> str:
+    """``message``, cut after :data:`MAX_MESSAGE_CHARS` characters."""
+    if len(message) <= MAX_MESSAGE_CHARS:
+        return message
+    return message[:MAX_MESSAGE_CHARS] + f" … (cut; {len(message):,} characters in all)"
+
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
@@ -35,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.run(args) or 0)
     except (CliError, ValueError, KeyError, FileNotFoundError) as exc:
-        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"glossplan {args.command}: error: {message}", file=sys.stderr)
+        message = str(exc.args[0] if isinstance(exc, KeyError) and exc.args else exc)
+        print(f"glossplan {args.command}: error: {cut(message)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a file named on the command line: a folder, no permission, ...
         where = f"{exc.filename}: " if exc.filename else ""

@@ -72,6 +72,17 @@ def test_a_case_file_with_a_byte_order_mark_is_read(tmp_path):
     assert load_case(path) == json.loads(Path(PATIENT).read_text())
 
 
+def test_a_message_that_echoes_a_huge_input_is_cut(capsys, tmp_path):
+    """A case whose element volume is an array nested 500 deep (under the parser's limit) was
+    echoed whole: a line of 1,117 characters of brackets."""
+    case = json.loads(Path(PATIENT).read_text())
+    case["steps"][0]["inputs"]["element_volume_mm3"] = json.loads("[" * 500 + "]" * 500)
+    path = tmp_path / "deep500.json"
+    path.write_text(json.dumps(case))
+    err = refused(capsys, ["evaluate", str(path), "--out", str(tmp_path / "o"), "--quiet"], "cut")
+    assert len(err) < 700
+
+
 def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):
     refused(capsys, ["evaluate", str(tmp_path), "--out", str(tmp_path / "o")], "case file")
 
