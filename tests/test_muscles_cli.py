@@ -38,6 +38,7 @@ def test_simulate_muscle_static_json(capsys):
         (["--muscle", "GGP=0.1", "--gravity-only"], "cannot be combined"),
         (["--excitations", "x.csv"], "needs --dynamic"),
         ([], "say what drives"),
+        (["--muscle", "GGP=0.1", "--element-volume", "39"], "voxel model only"),  # was ignored
     ],
 )
 def test_simulate_rejects_bad_muscle_arguments(capsys, argv, message):

@@ -31,6 +31,8 @@ MAX_DYNAMIC_S = 60.0
 """Longest ``--dynamic`` run, s of simulated time (a tongue movement takes about one)."""
 
 MM3 = 1e-9  # m^3 per mm^3
+DEFAULT_ELEMENT_VOLUME_MM3 = 16.0
+"""The voxel model's element volume without ``--element-volume`` (the paper's finest)."""
 
 
 def add_parser(sub) -> None:
@@ -50,7 +52,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--element-volume",
         type=float,
-        default=16.0,
+        default=None,
         metavar="MM3",
         help="voxel element volume in mm^3 (default 16; voxel model only)",
     )
@@ -139,8 +141,15 @@ def check_arguments(args) -> None:
     if args.trajectory is not None and not args.trajectory.endswith((".csv", ".json")):
         raise ValueError(f"--trajectory must end in .csv or .json, got {args.trajectory!r}")
     parse_muscles(args.muscle)
+    if args.model == "reference" and args.element_volume is not None:
+        raise ValueError(
+            "--element-volume applies to the voxel model only: the reference model is the "
+            "Buchaillard hex mesh itself"
+        )
     if args.model == "voxel":
-        element_volume_mm3(args.element_volume)
+        args.element_volume = element_volume_mm3(
+            DEFAULT_ELEMENT_VOLUME_MM3 if args.element_volume is None else args.element_volume
+        )
     if args.bulk_modulus is not None and not (
         MIN_BULK_MODULUS <= args.bulk_modulus <= MAX_BULK_MODULUS
     ):
