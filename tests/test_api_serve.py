@@ -38,3 +38,12 @@ def test_data_dir_in_use_is_refused(tmp_path, capsys):
         assert "in use" in err and "Traceback" not in err
     finally:
         store.close()
+
+
+def test_a_data_dir_that_is_a_file_is_refused(tmp_path, capsys):
+    """It said "[Errno 17] File exists"."""
+    plan = tmp_path / "plan.json"
+    plan.write_text("{}")
+    assert main(["serve", "--api-port", "0", "--data-dir", str(plan)]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert plan.read_text() == "{}"  # untouched

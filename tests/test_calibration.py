@@ -97,6 +97,10 @@ def test_round_trip_and_bad_files_raise_named_errors(stored, tmp_path):
             load_calibration(p)
     with pytest.raises(CalibrationError, match="cannot read"):
         load_calibration(tmp_path / "absent.json")
+    binary = tmp_path / "bin.json"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff")  # it gave a bare codec error, no file
+    with pytest.raises(CalibrationError, match="bin.json: it is not a JSON text file"):
+        load_calibration(binary)
     with pytest.raises(CalibrationError, match="bundles"):
         stored.for_bundles(stored.bundle_names[:-1])
 

@@ -70,3 +70,11 @@ def test_mesh_asks_whether_a_tiny_surface_is_in_metres(tmp_path, capsys):
     assert "spans only 0.06 x 0.04 x 0.03 mm: is it in metres?" in err, err
     trimesh.creation.box(extents=(60, 40, 30)).export(tmp_path / "box_mm.stl")
     assert main(["mesh", "--surface", str(tmp_path / "box_mm.stl"), "--element-volume", "141"]) == 0
+
+
+def test_mesh_of_a_missing_or_folder_surface_says_so(tmp_path, capsys):
+    """trimesh's words were "string is not a file: `nonexist.stl`"."""
+    assert main(["mesh", "--surface", str(tmp_path / "nonexist.stl")]) == 2
+    assert "nonexist.stl' does not exist" in capsys.readouterr().err
+    assert main(["mesh", "--surface", str(tmp_path)]) == 2
+    assert "is a folder, not a surface file" in capsys.readouterr().err

@@ -37,12 +37,17 @@ was 0.06 mm across, and the error spoke of the element size)."""
 
 def load_surface_mm(path: str):
     """A closed surface from a mesh file in millimetres, returned in metres."""
+    from pathlib import Path
+
     import numpy as np
     import trimesh
 
     from sim.intersections import count_self_intersections
     from sim.surface import check_closed_surface
 
+    if not Path(path).is_file():  # trimesh said "string is not a file: `x.stl`"
+        what = "is a folder, not a surface file" if Path(path).is_dir() else "does not exist"
+        raise ValueError(f"surface {path!r} {what}")
     try:
         mesh = trimesh.load(path, force="mesh")
     except (OSError, ValueError) as exc:

@@ -8,6 +8,7 @@ SIGTERM); binds 127.0.0.1 unless ``--host`` says otherwise.
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -107,6 +108,9 @@ def run(args) -> int:
         raise CliError(f"--max-sessions must be at least 1, got {args.max_sessions}")
     if args.data_dir is not None and not args.data_dir.strip():
         raise CliError("--data-dir is empty: name the folder for the saved plans")
+    if args.data_dir is not None and os.path.exists(args.data_dir):
+        if not os.path.isdir(args.data_dir):  # "[Errno 17] File exists" said nothing
+            raise CliError(f"--data-dir {args.data_dir!r} is a file, not a folder")
     try:
         store = Store(args.data_dir)
     except StoreError as exc:

@@ -195,6 +195,10 @@ def load_calibration(path: Path = CALIBRATION_PATH) -> MuscleCalibration:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise CalibrationError(f"cannot read muscle calibration {path}: {exc}") from None
+    except (UnicodeDecodeError, RecursionError):  # a binary file, or no calibration at all
+        raise CalibrationError(
+            f"cannot read muscle calibration {path}: it is not a JSON text file"
+        ) from None
     try:
         return MuscleCalibration.from_json(data)
     except CalibrationError as exc:
