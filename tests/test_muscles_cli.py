@@ -138,3 +138,13 @@ def test_study_element_size_writes_csv_and_png(tmp_path, capsys):
     assert (out / "element_size.png").stat().st_size > 10_000
     assert summary["rows"][0]["group"] == "GGP"
     assert main(["study", "element-size", "--out", str(out), "--groups", "XYZ"]) == 2
+
+
+def test_a_schedule_in_milliseconds_is_refused(tmp_path, capsys):
+    """Times 0 and 100000 (ms) were taken as seconds: a 1 s run saw the first values only."""
+    f = tmp_path / "ms.csv"
+    f.write_text("time,GGP\n0,0\n100000,0.4\n")
+    argv = ["simulate", "--excitations", str(f), "--dynamic", "1", "--element-volume", "141"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "times reach 100000 s, beyond the longest run (60 s)" in err and "ms" in err

@@ -168,6 +168,22 @@ def check_arguments(args) -> None:
                 f"--trajectory {args.trajectory!r} is the --excitations file: it would be "
                 "overwritten; name another file"
             )
+    if args.excitations is not None:
+        check_schedule_times(args.excitations)
+
+
+def check_schedule_times(path: str) -> None:
+    """Refuse a schedule whose times go beyond the longest run, :data:`MAX_DYNAMIC_S`: they
+    are in another unit (times in ms, 0 and 100000, were taken as seconds without a word,
+    and the run saw the first values only)."""
+    from sim.muscles.schedule import read_schedule
+
+    last = float(read_schedule(path).times[-1])
+    if last > MAX_DYNAMIC_S:
+        raise ValueError(
+            f"{path}: its times reach {last:g} s, beyond the longest run ({MAX_DYNAMIC_S:g} s): "
+            "the time column is in seconds (are its times in ms?)"
+        )
 
 
 def build_setup(args) -> SimulationSetup:
