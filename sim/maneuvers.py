@@ -550,17 +550,26 @@ def _softer(v: FibrosisVariant, solved: Sequence[FibrosisVariant]) -> FibrosisVa
 def check_maneuvers(maneuvers: Sequence[Maneuver]) -> None:
     if not maneuvers:
         raise ManeuverError("give at least one maneuver")
-    names = [m.name for m in maneuvers]
-    if len(set(names)) != len(names):
-        raise ManeuverError(f"maneuver names repeat: {', '.join(names)}")
+    twice = _repeated([m.name for m in maneuvers])
+    if twice:
+        raise ManeuverError(f"maneuver names repeat: {', '.join(twice)}")
+
+
+def _repeated(names: list[str]) -> list[str]:
+    """The names that occur more than once, in order of first occurrence."""
+    return [n for i, n in enumerate(names) if names.count(n) > 1 and names.index(n) == i]
 
 
 def check_variants(variants: Sequence[FibrosisVariant]) -> None:
     """Raises :class:`ManeuverError` when two variants (or one and the pre-op model) share
     a name."""
-    names = [PREOP] + [v.name for v in variants]
-    if len(set(names)) != len(names):
-        raise ManeuverError(f"fibrosis variants repeat a name: {', '.join(names[1:])}")
+    twice = _repeated([PREOP] + [v.name for v in variants])
+    if twice:
+        raise ManeuverError(
+            f"fibrosis variants repeat a name: {', '.join(twice)} (a variant is named by its "
+            "extent in mm and its factor, to 6 significant digits each: 7 and 7.0000001 mm "
+            "share a name)"
+        )
 
 
 def asymmetry(distances_mm: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float]]:

@@ -88,9 +88,14 @@ def test_bad_maneuver_inputs_are_refused_before_the_surgery_runs():
     case = load_case(CASE_PATH)
     man = case["steps"][-1]["inputs"]
     for edit, match in (
-        (lambda m: m["maneuvers"][1].update(name="forward"), "maneuver names repeat"),
+        (lambda m: m["maneuvers"][1].update(name="forward"), "maneuver names repeat: forward$"),
         (lambda m: m["maneuvers"][0].update(tip_displacement_mm=[0, 0, 0]), "not be zero"),
-        (lambda m: m["fibrosis_variants"].append(dict(m["fibrosis_variants"][0])), "repeat"),
+        (  # only the repeated name is listed (every variant was)
+            lambda m: m["fibrosis_variants"].append(
+                {**m["fibrosis_variants"][0], "extent_mm": 7.0000001}
+            ),
+            r"repeat a name: 7mm_x6 \(a variant is named",
+        ),
         (lambda m: m["fibrosis_variants"][0].update(extent_mm=float("nan")), "extent_mm: nan"),
         (lambda m: m.update(inverse_tolerance_mm=float("inf")), "inverse_tolerance_mm: inf"),
     ):
