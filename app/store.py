@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import logging
 import os
 import shutil
 import sqlite3
@@ -40,6 +41,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import platformdirs
+
+log = logging.getLogger(__name__)
 
 DB_NAME = "glossplan.sqlite3"
 LOCK_NAME = "server.lock"
@@ -339,12 +342,21 @@ class Store:
 
 
 def _job_record(row) -> JobRecord:
+    """A stored job. Its inputs are a record of what it was asked, not of the plan: where they
+    cannot be read back (a damaged row) they read as ``{}``, so the session's state and its
+    other requests still answer (the row made every state read raise; a worker thread died
+    on it and an undo answered 500 after it was done)."""
+    try:
+        inputs = json.loads(row[4])
+    except (TypeError, ValueError, RecursionError):
+        log.warning("job %s: its stored inputs are unreadable; read as {}", row[0])
+        inputs = {}
     return JobRecord(
         id=row[0],
         session_id=row[1],
         kind=row[2],
         step=row[3],
-        inputs=json.loads(row[4]),
+        inputs=inputs,
         status=row[5],
         message=row[6],
         error=row[7],

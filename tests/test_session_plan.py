@@ -64,6 +64,24 @@ def test_steps_undo_and_redo(manager):
     assert err.value.code == "nothing_to_undo"
 
 
+def test_a_damaged_job_row_leaves_the_session_working(manager, caplog):
+    """One job row whose inputs could not be read back made every state read raise: the
+    worker thread died on its event (the request hung), and an undo answered 500 after it
+    had undone the step. The job's inputs now read as {} and the session goes on."""
+    s = new_session(manager)
+    for step in STEPS[:2]:
+        assert s.run_step(step["step"], step["inputs"]).status == "done"
+    store = manager.store
+    with store._lock:
+        store._conn.execute("UPDATE jobs SET inputs='garbage' WHERE session_id=?", (s.id,))
+    state = s.state()
+    assert [j["status"] for j in s.jobs()] == ["done", "done"]
+    assert "unreadable" in caplog.text
+    job = s.run_step(STEPS[2]["step"], STEPS[2]["inputs"])  # its events read the state
+    assert job.status == "done" and s.state()["step_reached"] == "resection_volume"
+    assert s.undo()["step_reached"] == state["step_reached"] == "delineation"
+
+
 def test_order_and_input_errors_change_nothing(manager):
     s = new_session(manager)
     with pytest.raises(Conflict) as err:
