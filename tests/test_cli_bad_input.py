@@ -83,6 +83,22 @@ def test_a_message_that_echoes_a_huge_input_is_cut(capsys, tmp_path):
     assert len(err) < 700
 
 
+def test_a_case_that_fails_while_computing_leaves_no_empty_folder(capsys, tmp_path):
+    """Delineation points in metres pass the case's schema and fail in the delineation step;
+    the --out folder made for the run stayed behind, empty. One that existed stays."""
+    case = json.loads(Path(PATIENT).read_text())
+    points = case["steps"][1]["inputs"]["points_mm"]
+    case["steps"][1]["inputs"]["points_mm"] = [[c * 1e-3 for c in p] for p in points]
+    path = tmp_path / "metres.json"
+    path.write_text(json.dumps(case))
+    argv = ["evaluate", str(path), "--element-volume", "141", "--quiet", "--out"]
+    refused(capsys, [*argv, str(tmp_path / "new" / "o")], "from the surface")
+    assert not (tmp_path / "new" / "o").exists()
+    (tmp_path / "mine").mkdir()
+    refused(capsys, [*argv, str(tmp_path / "mine")], "from the surface")
+    assert (tmp_path / "mine").is_dir()
+
+
 def test_evaluate_of_a_folder_is_refused(capsys, tmp_path):
     refused(capsys, ["evaluate", str(tmp_path), "--out", str(tmp_path / "o")], "case file")
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 from app.commands.outputs import add_overwrite, output_folder
 from app.commands.values import element_volume_mm3
@@ -71,19 +72,20 @@ def run(args) -> int:
         element_volume_mm3(args.element_volume)
     case = load_case(args.case)
     planned_steps(case, args.element_volume)  # a bad case makes no folder
-    output_folder(args.out, WRITES, args.overwrite)  # fails now, not after the evaluation
+    made = not Path(args.out).exists()
+    out = output_folder(args.out, WRITES, args.overwrite)  # fails now, not after evaluating
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
     try:
         evaluation = evaluate_case(case, args.element_volume, progress)
-    except RuntimeError as exc:
+    except BaseException as exc:  # noqa: BLE001 -- tidy up, then report as before
         if not args.quiet:
             progress.finish()
-        print(f"glossplan evaluate: the simulation failed: {exc}", file=sys.stderr)
-        return 1
-    except ValueError:  # a plan a step refuses: the error goes below the progress line
-        if not args.quiet:
-            progress.finish()
-        raise
+        if made and not any(out.iterdir()):  # a failed run leaves no empty folder behind
+            out.rmdir()
+        if isinstance(exc, RuntimeError):
+            print(f"glossplan evaluate: the simulation failed: {exc}", file=sys.stderr)
+            return 1
+        raise  # a plan a step refuses (the error goes below the progress line), an interrupt
     if not args.quiet:
         progress.finish()
     paths = write_outputs(evaluation, args.out)
