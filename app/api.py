@@ -413,13 +413,15 @@ class ApiHandler(BaseHTTPRequestHandler):
             if "step" in params:  # a path's step names a plan step: 404 before the body is read
                 self._check_step(params["step"])
             session = self._session(params["session_id"]) if route.auth else None
-            body = self._read_body(route.body is not None)
+            try:
+                body = self._read_body(route.body is not None)
+            except TimeoutError:  # a client that stalled mid-body: drop it, nothing to answer
+                self.close_connection = True
+                return
             getattr(self, "h_" + route.handler)(session=session, body=body, **params)
         except SessionError as exc:
             self._error(exc.status, exc.code, exc.message, getattr(exc, "headers", None))
         except (BrokenPipeError, ConnectionResetError):
-            self.close_connection = True
-        except TimeoutError:  # a client that stalled mid-body: drop it, nothing to answer
             self.close_connection = True
         except Exception:  # noqa: BLE001 -- answer 500 rather than drop the connection
             log.exception("internal error on %s %s", method, self.path)

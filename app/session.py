@@ -495,13 +495,21 @@ class Session:
         # a light step whose earlier steps are all light (so restoring them is quick too)
         return self._run(job, task, wait, slot=any(s.heavy for s in self._steps[: index + 1]))
 
-    def undo(self) -> dict:
-        """Remove the last step; returns the new state. :class:`Conflict`
-        ``nothing_to_undo`` on an empty plan, ``busy`` while a job changes the plan."""
+    def undo(self, last: str | None = None) -> dict:
+        """Remove the last step; returns the new state. ``last``: the step the caller means
+        to remove (a confirmed dialog), refused with :class:`Conflict` ``plan_changed`` if
+        the plan's last step is another by now. :class:`Conflict` ``nothing_to_undo`` on an
+        empty plan, ``busy`` while a job changes the plan."""
         with self._lock:
             self._check_idle()
             if not self._records:
                 raise Conflict("nothing to undo: the plan is empty", "nothing_to_undo")
+            if last is not None and self._records[-1].name != last:
+                raise Conflict(
+                    f"the plan changed: its last step is now {self._records[-1].name!r}, not "
+                    f"{last!r}; nothing was undone",
+                    "plan_changed",
+                )
             self._store.delete_step(self.id, len(self._records) - 1)
             self._records.pop()
             del self._values[len(self._records) :]
@@ -529,8 +537,8 @@ class Session:
             while (
                 keep < min(len(current), len(planned))
                 and current[keep].name == planned[keep][0].name
-                and current[keep].inputs == planned[keep][1]
-            ):
+                and planned[keep][0].recorded(current[keep].inputs) == planned[keep][1]
+            ):  # (as computed: a saved old suture's plan file says unload_gravity false)
                 keep += 1
             n = max(len(planned), 1)
             values = self._ensure_values(

@@ -251,6 +251,16 @@ class SessionWorker:
                 job.error = "the planner could not record this job (details in the server log)"
                 job.error_code, job.error_type = INTERNAL_ERROR, None
                 job.updated = time.time()
+        # the session's bookkeeping and the final event, each as far as it goes (without the
+        # event a UI kept the job running, and its buttons waiting, until a reload)
+        for announce in (
+            self._on_finished,
+            lambda j: self._emit({"type": "job", "job": j.to_dict()}),
+        ):
+            try:
+                announce(job)
+            except Exception:  # noqa: BLE001 -- logged; the waiters must still wake
+                log.error("job %s: %s", job.id, traceback.format_exc())
         job._finished.set()
 
     def _drain(self) -> None:

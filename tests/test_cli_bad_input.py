@@ -93,7 +93,7 @@ def test_a_case_that_fails_while_computing_leaves_no_empty_folder(capsys, tmp_pa
     path.write_text(json.dumps(case))
     argv = ["evaluate", str(path), "--element-volume", "141", "--quiet", "--out"]
     refused(capsys, [*argv, str(tmp_path / "new" / "o")], "from the surface")
-    assert not (tmp_path / "new" / "o").exists()
+    assert not (tmp_path / "new").exists()  # nor the folder made above it
     (tmp_path / "mine").mkdir()
     refused(capsys, [*argv, str(tmp_path / "mine")], "from the surface")
     assert (tmp_path / "mine").is_dir()

@@ -30,7 +30,7 @@ def test_simulate_reference_under_gravity_json(capsys):
 
 def test_simulate_rejects_bad_arguments(capsys):
     assert main(["simulate", "--gravity-only", "--bulk-modulus", "-5"]) == 2
-    assert "--bulk-modulus must be in [1383," in capsys.readouterr().err
+    assert "--bulk-modulus must be in [1382.67," in capsys.readouterr().err
     assert main(["simulate", "--gravity-only", "--bulk-modulus", "1e-300"]) == 2  # auxetic
     assert "Poisson's ratio 0" in capsys.readouterr().err
     assert main(["simulate", "--model", "reference"]) == 2

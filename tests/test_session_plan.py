@@ -57,7 +57,11 @@ def test_steps_undo_and_redo(manager):
     s.undo()
     s.run_step("resection_volume", STEPS[2]["inputs"])
     assert [x["summary"] for x in s.state()["steps"]] == summaries
-    s.undo(), s.undo(), s.undo()
+    with pytest.raises(Conflict) as err:  # a dialog confirmed after the plan changed
+        s.undo(last="resection")
+    assert err.value.code == "plan_changed" and "nothing was undone" in err.value.message
+    assert s.state()["step_reached"] == "resection_volume"
+    s.undo(last="resection_volume"), s.undo(), s.undo()
     assert s.plan()["steps"] == []
     with pytest.raises(Conflict) as err:
         s.undo()

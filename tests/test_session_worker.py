@@ -201,6 +201,11 @@ def test_a_failure_to_record_or_announce_a_job_ends_it_and_the_worker_goes_on():
     assert (a.status, b.status, c.status) == ("done", "failed", "done")
     assert b.error_code == "internal_error" and "server log" in b.error
     assert ran == ["a", "c"]  # b's task never ran: its start could not be recorded
+    # b's end was still announced and booked (a UI waited for it until a reload)
+    final = [
+        e["job"]["status"] for e in rec.events if e["type"] == "job" and e["job"]["job_id"] == "b"
+    ]
+    assert final == ["failed"] and ("b", "failed") in rec.finished
     w.close(5)
 
 

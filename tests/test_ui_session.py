@@ -400,14 +400,17 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     client.click(keep)
     idle(view)
     assert [s["step"] for s in view.session.state()["steps"]] == steps  # kept
-    for _ in range(2):
+    for clicks in (2, 1):  # a double click on "Undo it" undid two steps: it undoes one
         asked = view.dialog
         client.click(view.panel.undo_step)
         wait_for(lambda asked=asked: view.dialog is not asked, "the undo's question", 30)
         _, confirm, _ = view.dialog
-        client.click(confirm)
+        for _ in range(clicks):
+            client.click(confirm)
         n = len(steps) - 1
         wait_for(lambda n=n: len(view.session.state()["steps"]) == n, "the undo", 30)
+        idle(view)
+        assert len(view.session.state()["steps"]) == n
         steps = steps[:-1]
     wait_for(lambda: "postop" not in view.drawn, "the post-op model taken back", 30)
     idle(view)
@@ -496,6 +499,7 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
     title, body = notes.pop()
     assert title == "Cannot suture yet" and "still working" in body and "URpN" not in body
     failed = {
+        "job_id": "replay00000000ab",
         "kind": "replay",
         "step": None,
         "status": "failed",
@@ -514,7 +518,8 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
     )
     assert "loading the plan" in view.panel.progress_label.content
     # a running step's own name is said once ("suture · suture: pulling, step 2")
-    running = {**failed, "kind": "step", "step": "suture", "status": "running", "error": None}
+    running = {**failed, "job_id": "suture00000000ab", "kind": "step", "step": "suture"}
+    running.update(status="running", error=None)
     running.update(progress=0.3, message="suture: pulling, step 2", error_code=None)
     view.act("show the job", lambda: view._show_job(running))
     idle(view)
@@ -635,3 +640,36 @@ def test_suture_status_reads_the_knots_while_settling():
     settle = {**pull, "stage": "settle", "step": 3, "forces_n": []}
     settle["knots_mm"] = [[[0.0, 0.0, 0.0], [0.0, 0.4, 0.0]], [[1.0, 0.0, 0.0], [1.0, 0.0, 1.5]]]
     assert suture_status(settle) == "Suturing · settling · step 4 · widest knot 1.50 mm"
+
+
+def test_messages_name_controls_the_panel_has(tab):
+    """Messages named "Fibrosis extent (mm)" and "Element size (mm³)", which the panel calls
+    "Extent (mm)" (under Fibrosis) and "FE element (mm³)"."""
+    from app.ui.app import CONTROL_LABELS
+
+    view = tab[0]
+    labels = {getattr(h, "label", None) for h in vars(view.panel).values()}
+    for key, said in CONTROL_LABELS.items():
+        if key != "halfway_offsets_mm":  # dragged in the scene, not a panel control
+            assert said.split(", under ")[0] in labels, said
+
+
+def test_a_frame_that_comes_after_its_jobs_end_is_not_drawn(tab):
+    """The painter keeps one task per key, in the place of the key's first post: a job's
+    last event ("cancelled") took the place of its earlier "running" one, ran before the
+    frame posted after that, and the frame drew the cancelled suture back."""
+    view, _, _, _, events = tab
+    idle(view)
+    frame = next(e for e in events if e["type"] == "frame")
+    job = next(
+        e["job"] for e in events if e["type"] == "job" and e["job"]["job_id"] == frame["job_id"]
+    )
+    gate = threading.Event()
+    view.painter.post("hold", lambda: gate.wait(10))
+    view._on_event({"type": "job", "job": {**job, "status": "running"}})
+    view._on_event(frame)
+    view._on_event({"type": "job", "job": {**job, "status": "cancelled", "message": "x"}})
+    gate.set()
+    idle(view)
+    assert view.scene.get_handle_by_name("/postop/suture") is None
+    assert view._streaming is None

@@ -65,6 +65,26 @@ class TerminalProgress:
             self.stream.flush()
 
 
+def new_folders(path: Path) -> list[Path]:
+    """The folders that making ``path`` creates, deepest first (none if it exists)."""
+    missing = []
+    for folder in (path, *path.parents):
+        if folder.exists():
+            break
+        missing.append(folder)
+    return missing
+
+
+def remove_if_empty(folders: list[Path]) -> None:
+    """Remove ``folders`` (deepest first) while each is empty; stop at the first that is not
+    or that cannot be removed."""
+    for folder in folders:
+        try:
+            folder.rmdir()  # only an empty folder goes
+        except OSError:
+            return
+
+
 def run(args) -> int:
     from app.evaluate import evaluate_case, load_case, planned_steps, warnings_of, write_outputs
 
@@ -72,16 +92,15 @@ def run(args) -> int:
         element_volume_mm3(args.element_volume)
     case = load_case(args.case)
     planned_steps(case, args.element_volume)  # a bad case makes no folder
-    made = not Path(args.out).exists()
-    out = output_folder(args.out, WRITES, args.overwrite)  # fails now, not after evaluating
+    made = new_folders(Path(args.out))
+    output_folder(args.out, WRITES, args.overwrite)  # fails now, not after the evaluation
     progress = (lambda f, m="", frame=None: None) if args.quiet else TerminalProgress()
     try:
         evaluation = evaluate_case(case, args.element_volume, progress)
     except BaseException as exc:  # noqa: BLE001 -- tidy up, then report as before
         if not args.quiet:
             progress.finish()
-        if made and not any(out.iterdir()):  # a failed run leaves no empty folder behind
-            out.rmdir()
+        remove_if_empty(made)  # a failed run leaves no empty folder of its own behind
         if isinstance(exc, RuntimeError):
             print(f"glossplan evaluate: the simulation failed: {exc}", file=sys.stderr)
             return 1

@@ -154,7 +154,7 @@ def check_arguments(args) -> None:
         MIN_BULK_MODULUS <= args.bulk_modulus <= MAX_BULK_MODULUS
     ):
         raise ValueError(
-            f"--bulk-modulus must be in [{MIN_BULK_MODULUS:.0f}, {MAX_BULK_MODULUS:g}] Pa "
+            f"--bulk-modulus must be in [{MIN_BULK_MODULUS:g}, {MAX_BULK_MODULUS:g}] Pa "
             f"(from Poisson's ratio 0 to nearly incompressible), got {args.bulk_modulus} Pa"
         )
     if args.dynamic is not None and not (0 < args.dynamic <= MAX_DYNAMIC_S):

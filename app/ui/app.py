@@ -95,11 +95,12 @@ CONTROL_LABELS = {
     "halfway_depth_mm": "Halfway depth (mm)",
     "halfway_offsets_mm": "A dragged halfway vertex",
     "force_n": "Suture pull force (N)",
-    "fibrosis_extent_mm": "Fibrosis extent (mm)",
-    "fibrosis_factor": "Fibrosis stiffness factor",
-    "element_volume_mm3": "Element size (mm³)",
+    "fibrosis_extent_mm": "Extent (mm), under Fibrosis",
+    "fibrosis_factor": "Stiffness factor, under Fibrosis",
+    "element_volume_mm3": "FE element (mm³)",
 }
-"""The panel's label of each step input it sets, for messages about them."""
+"""The panel's label of each step input it sets (:func:`app.ui.panel.build_panel`), for
+messages about them."""
 
 
 def in_panel_words(message: str) -> str:
@@ -158,6 +159,8 @@ class TabView:
         self._see_through = False  # the tongue was made translucent for the first volume
         self.muscles: dict[str, viser.BatchedMeshHandle] = {}
         self._frame_faces: np.ndarray | None = None
+        self._streaming: str | None = None
+        """The id of the running job whose suture frames are drawn (None: none runs)."""
         self._force_mm_per_n: float | None = None
         """Arrow length (mm) per newton of the suture being streamed."""
         self._state: dict | None = None
@@ -260,10 +263,10 @@ class TabView:
         elif kind == "plan":
             self.painter.post("plan", self.sync_plan)
         elif kind == "frame":
-            frame = event["frame"]
+            frame, job_id = event["frame"], event.get("job_id")
             if "surface_faces" in frame:  # only the first frame has them: keep them now
                 self._frame_faces = np.asarray(frame["surface_faces"], dtype=np.uint32)
-            self.painter.post("frame", lambda: self._draw_frame(frame))
+            self.painter.post("frame", lambda: self._draw_frame(frame, job_id))
 
     def _show_job(self, job: dict) -> None:
         p = self.panel
@@ -271,6 +274,9 @@ class TabView:
         label = JOB_LABELS.get(job["kind"], job["step"] or job["kind"])
         if job["kind"] == "restore":
             return
+        streamed = job["step"] == "suture" or job["kind"] == "replay"  # suture frames
+        if streamed:  # frames of no running job are not drawn (see _draw_frame)
+            self._streaming = job["job_id"] if status in ("queued", "running") else None
         if status in ("queued", "running"):
             p.progress.visible = True
             p.progress.value = 100.0 * float(job["progress"])
@@ -292,7 +298,6 @@ class TabView:
                 self.notify(f"{title} failed", readable_error(job))
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
-            streamed = job["step"] == "suture" or job["kind"] == "replay"  # suture frames
             if streamed:
                 self._force_mm_per_n = None  # the next suture scales its arrows afresh
             if status != "done" and streamed:  # a cancelled load's frames belong to no plan
@@ -719,15 +724,17 @@ class TabView:
         shown = [self.outcomes[n] for n in POSTOP_STAGES if n in self.outcomes]
         self.panel.outcome_info.content = "\n\n".join(shown)
 
-    def _draw_frame(self, frame: dict) -> None:
+    def _draw_frame(self, frame: dict, job_id: str | None) -> None:
         """One streamed suturing frame (paper Figure 6): the deforming surface, each point
         force as an arrow from where it acts along its force vector (drawn
         ``self._force_mm_per_n`` mm per newton: the largest force of the suture's first frame
         is :data:`FORCE_ARROW_MM` long, so the arrows shrink as the forces decay near their
-        targets), the targets as dots, the knots as segments."""
+        targets), the targets as dots, the knots as segments. A frame of a job that has
+        ended is dropped: the painter may run it after the job's last event, which took an
+        earlier place in its queue, and it drew a cancelled suture back."""
         s = self.scene
         faces = self._frame_faces
-        if faces is None:
+        if faces is None or job_id != self._streaming:
             return
         vertices = np.asarray(frame["surface_vertices_mm"], dtype=np.float32)
         points = np.asarray(frame["force_points_mm"], dtype=float).reshape(-1, 3) * MM
@@ -1052,28 +1059,38 @@ class TabView:
             "computing them again takes time. Save the plan file first to keep a copy.",
             ("Undo it", "Keep it"),
             "undo",
-            self.session.undo,
+            lambda: self.session.undo(last=spec.name),  # that step, not whatever is last then
         )
 
     def _ask(self, title: str, text: str, answers: tuple[str, str], what: str, fn) -> None:
         """A dialog: ``answers[0]`` (red) runs ``fn`` as :meth:`act` does (``what`` names it),
-        ``answers[1]`` closes it and changes nothing."""
+        ``answers[1]`` closes it and changes nothing. One dialog at a time: a new one closes
+        the last; and a dialog answers once (a double click on "Undo it" undid two steps)."""
+        if self.dialog is not None:
+            self._close_dialog()
         gui = self.client.gui
         modal = gui.add_modal(title)
         with modal:
             gui.add_markdown(text)
             confirm = gui.add_button(answers[0], color="red")
             keep = gui.add_button(answers[1])
-        self.dialog = (modal, confirm, keep)
+        dialog = self.dialog = (modal, confirm, keep)
 
         @confirm.on_click
         def _(_event) -> None:
-            modal.close()
-            self.act(what, fn)
+            if self.dialog is dialog:  # not answered yet
+                self._close_dialog()
+                self.act(what, fn)
 
         @keep.on_click
         def _(_event) -> None:
-            modal.close()
+            if self.dialog is dialog:
+                self._close_dialog()
+
+    def _close_dialog(self) -> None:
+        modal = self.dialog[0]
+        self.dialog = None
+        modal.close()
 
     def _undo_point(self) -> None:
         if "delineation" in self.done():

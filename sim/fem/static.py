@@ -641,13 +641,17 @@ def newton(system, x, lam, tol, factor, opts, norms):
 
 
 def roundoff_force(model: FEModel, free_dofs: int) -> float:
-    """N: a bound on the round-off of ‖R‖, 64 ε σ A √n with σ the largest element's bulk
+    """N: a bound on the round-off of ‖R‖, 16 ε σ A √n with σ the largest element's bulk
     modulus (its stiffness scale included), A the mean element's face area and n the free
-    DOFs. The residual of a stress-free mesh at rest is a few ε σ A √n (1.4e-12 N at
-    141 mm^3 with elements 24 times stiffer, above the 1e-12 N of ``atol``)."""
+    DOFs. The residual of a stress-free mesh at rest is about 4 ε σ A √n (1.4e-12 N at
+    141 mm^3 with elements 24 times stiffer, above the 1e-12 N of ``atol``). At the default
+    bulk modulus it is far below the relative tolerance of a loaded solve. With a bulk
+    modulus 10^4 times the default and elements 24 times stiffer (``simulate
+    --bulk-modulus`` takes up to 10^10 Pa, 10^5 times) it exceeds it, and the solve stops at
+    round-off that it could not get below anyway."""
     volume = float(model.discretization.node_volume.sum()) / max(model.mesh.element_count, 1)
     stress = float(np.max(model.scale)) * model.material.kappa
-    return 64.0 * np.finfo(float).eps * stress * volume ** (2.0 / 3.0) * np.sqrt(free_dofs)
+    return 16.0 * np.finfo(float).eps * stress * volume ** (2.0 / 3.0) * np.sqrt(free_dofs)
 
 
 def solve_static(
