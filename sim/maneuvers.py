@@ -23,6 +23,7 @@ e.g. ``7mm_x6`` (:attr:`FibrosisVariant.name`).
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -557,7 +558,7 @@ def check_maneuvers(maneuvers: Sequence[Maneuver]) -> None:
 
 def _repeated(names: list[str]) -> list[str]:
     """The names that occur more than once, in order of first occurrence."""
-    return [n for i, n in enumerate(names) if names.count(n) > 1 and names.index(n) == i]
+    return [n for n, k in Counter(names).items() if k > 1]
 
 
 def check_variants(variants: Sequence[FibrosisVariant]) -> None:

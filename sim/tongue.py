@@ -37,10 +37,14 @@ def mirror_symmetric(points: np.ndarray, tolerance: float = MIRROR_TOLERANCE) ->
     return 0.5 * (x + flipped[twin])  # exact: negating y and adding commute
 
 
-def reference_hexmesh(ref: ReferenceModel | None = None) -> HexMesh:
-    """The Buchaillard hex mesh (tissue nodes only) with jaw and hyoid nodes fixed."""
+def reference_hexmesh(
+    ref: ReferenceModel | None = None, nodes: np.ndarray | None = None
+) -> HexMesh:
+    """The Buchaillard hex mesh (tissue nodes only) with jaw and hyoid nodes fixed; ``nodes``
+    (all the reference's nodes, m) in place of ``ref.nodes`` if given."""
     ref = ref or load_reference()
-    return HexMesh(ref.nodes[: ref.tissue_node_count], ref.hexes, ref.fixed_nodes)
+    nodes = ref.nodes if nodes is None else nodes
+    return HexMesh(nodes[: ref.tissue_node_count], ref.hexes, ref.fixed_nodes)
 
 
 @lru_cache(maxsize=1)
@@ -62,9 +66,7 @@ def preop_surface() -> trimesh.Trimesh:
     """The smooth surface of the built-in tongue (cached; treat it as read-only): of the
     reference hex mesh with its nodes made exact mirror images about y = 0
     (:func:`mirror_symmetric`), so the surface and its voxel meshes are mirror-symmetric."""
-    ref = load_reference()
-    nodes = _symmetric_reference_nodes()[: ref.tissue_node_count]
-    return tongue_surface(HexMesh(nodes, ref.hexes, ref.fixed_nodes))
+    return tongue_surface(reference_hexmesh(nodes=_symmetric_reference_nodes()))
 
 
 def preop_voxel_mesh(element_volume: float) -> VoxelMesh:

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from app.commands.outputs import add_overwrite, output_folder
-from app.commands.values import element_volume_mm3
+from app.commands.values import element_volume_mm3, repeated
 
 
 def _add_out(p) -> None:
@@ -37,9 +37,7 @@ def _groups(arg: str | None) -> tuple[str, ...]:
     unknown = [g for g in groups if g not in GROUPS]
     if unknown or not groups:
         raise ValueError(f"--groups: unknown group(s) {unknown or arg!r}; use {', '.join(GROUPS)}")
-    twice = sorted({g for g in groups if groups.count(g) > 1})
-    if twice:
-        raise ValueError(f"--groups names {', '.join(twice)} twice")
+    repeated("--groups", groups)
     return groups
 
 
@@ -65,9 +63,7 @@ def _run_element_size(args) -> int:
     volumes = [element_volume_mm3(v, "--element-volumes") for v in args.element_volumes]
     if not volumes:
         raise ValueError("--element-volumes is empty: name at least one element volume (mm^3)")
-    twice = sorted({v for v in volumes if volumes.count(v) > 1})
-    if twice:
-        raise ValueError(f"--element-volumes names {', '.join(f'{v:g}' for v in twice)} twice")
+    repeated("--element-volumes", volumes, lambda v: f"{v:g}")
     groups = _groups(args.groups)
     out = output_folder(args.out, ELEMENT_SIZE_WRITES, args.overwrite)
     log = None if args.json else (lambda msg: print(f"  solving {msg}", flush=True))

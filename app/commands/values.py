@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 from app.steps.fe_mesh import ELEMENT_VOLUME_RANGE_MM3
 
@@ -20,3 +21,10 @@ def element_volume_mm3(value: float, option: str = "--element-volume") -> float:
             f"and 141), got {value:g} mm^3"
         )
     return v
+
+
+def repeated(option: str, values, shown=str) -> None:
+    """ValueError naming the values ``option`` gives more than once (each ``shown``)."""
+    twice = [v for v, k in Counter(values).items() if k > 1]
+    if twice:
+        raise ValueError(f"{option} names {', '.join(shown(v) for v in twice)} twice")
