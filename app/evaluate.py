@@ -342,9 +342,8 @@ def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
         "Pre- and post-operative shapes; grey: delineated area, wound, fibrosis": shapes_png(
             _mm_views(values, variants)
         ),
-        "Tongue-tip travelled distance per maneuver and model variant (paper Figure 10)": (
-            travel_chart_png(results["maneuvers"])
-        ),
+        "Tongue-tip travelled distance in each maneuver's direction, per model variant "
+        "(paper Figure 10)": (travel_chart_png(results["maneuvers"])),
     }
     page = render_html(results, images)
     findings = findings_html(results["paper_comparison"]["findings"])

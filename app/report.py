@@ -58,7 +58,8 @@ def travel_chart_png(
     figsize: tuple[float, float] = (9, 4.2),
     legend_columns: int = 4,
 ) -> bytes:
-    """Grouped bar chart of the tip's travelled distance (mm) per maneuver and model variant
+    """Grouped bar chart of the tip's travelled distance in each maneuver's direction (mm) per
+    maneuver and model variant
     (the paper's Figure 10); ``figsize`` in inches (the report's default; the UI's panel
     takes a narrower one, so that its words stay readable at the panel's width)."""
     from matplotlib import colormaps
@@ -80,7 +81,7 @@ def travel_chart_png(
             color=colour,
         )
     ax.set_xticks(np.arange(len(names)), names)
-    ax.set_ylabel("tongue-tip travelled distance (mm)")
+    ax.set_ylabel("tip's travel in the maneuver's direction (mm)")
     ax.set_title("Predicted mobility per maneuver and model variant")
     ax.legend(fontsize=9, ncol=legend_columns, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     ax.grid(axis="y", alpha=0.3)
@@ -118,11 +119,12 @@ def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | No
     return _png(fig)
 
 
-#: results.csv's columns after maneuver and variant: the travelled distance, its parts along
-#: and off the maneuver's direction, and the final tip position (all mm)
+#: results.csv's columns after maneuver and variant: the travelled distance (in the maneuver's
+#: direction), the tip's straight-line displacement, its deviation off the maneuver's
+#: direction, and the final tip position (all mm)
 CSV_QUANTITIES = (
     "travelled_distance_mm",
-    "along_direction_mm",
+    "tip_displacement_mm",
     "off_direction_mm",
     "tip_x_mm",
     "tip_y_mm",
@@ -131,16 +133,18 @@ CSV_QUANTITIES = (
 
 
 def _travel_row(travel: Mapping | None) -> list[str]:
-    """The along, off and tip columns of one maneuver and variant (empty without details)."""
+    """The displacement, deviation and tip columns of one maneuver and variant (empty without
+    details)."""
     if not travel:
         return [""] * (len(CSV_QUANTITIES) - 1)
-    parts = [travel["along_direction_mm"], travel["off_direction_mm"], *travel["tip_mm"]]
+    parts = [travel["tip_displacement_mm"], travel["off_direction_mm"], *travel["tip_mm"]]
     return [f"{v:.4f}" for v in parts]
 
 
 def results_csv(results: Mapping) -> str:
-    """One row per maneuver and variant: travelled distance, its parts along and off the
-    maneuver's direction and the final tip position, mm (the last five from
+    """One row per maneuver and variant: travelled distance in the maneuver's direction, the
+    tip's straight-line displacement, its deviation off the direction and the final tip
+    position, mm (the last five from
     ``results["travel"]``, left empty where it has no entry)."""
     out = io.StringIO()
     writer = csv.writer(out)
@@ -154,14 +158,14 @@ def results_csv(results: Mapping) -> str:
 
 
 def _direction_tables(results: Mapping, variants: list[str]) -> str:
-    """Two tables of the tip's travel split along and off each maneuver's direction (mm),
-    or nothing when ``results`` has no ``travel`` details."""
+    """Two tables of the tip's straight-line displacement and its deviation off each
+    maneuver's direction (mm), or nothing when ``results`` has no ``travel`` details."""
     travel = results.get("travel")
     if not travel:
         return ""
     html_parts = []
     for key, title in (
-        ("along_direction_mm", "Reach along the maneuver's direction (mm)"),
+        ("tip_displacement_mm", "Straight-line displacement of the tip (mm)"),
         ("off_direction_mm", "Deviation off the maneuver's direction (mm)"),
     ):
         rows = [
@@ -171,10 +175,10 @@ def _direction_tables(results: Mapping, variants: list[str]) -> str:
         html_parts.append(f"<h2>{title}</h2>\n{_table(rows, ['maneuver'] + variants)}")
     return (
         "\n".join(html_parts)
-        + '\n<p class="note">The travelled distance is the length of the tip\'s displacement'
-        " from its own rest position. Its part along the maneuver's direction is the reach; "
-        "the part off it is a deviation: a tip that moves crooked can travel further than one "
-        "that moves straight and still reach less far.</p>"
+        + '\n<p class="note">The travelled distance is how far the tip moves in the '
+        "maneuver's direction from its own rest position, as the paper measured it. A tip that "
+        "moves crooked also deviates off that direction: its straight-line displacement is "
+        "then longer than its travelled distance.</p>"
     )
 
 
@@ -234,7 +238,7 @@ counselling, not a measurement. Model: Buchaillard et al. 2009 tongue (ArtiSynth
 method after Voskuilen et al. 2019.</p>
 {_warnings_html(results.get("warnings", []))}
 {figures}
-<h2>Tongue-tip travelled distance (mm)</h2>
+<h2>Tongue-tip travelled distance in the maneuver's direction (mm)</h2>
 {_table(travel_rows, ["maneuver"] + variants)}
 {_direction_tables(results, variants)}
 <h2>Left-right asymmetry (mm)</h2>

@@ -9,9 +9,13 @@ The pipeline:
 2. :func:`tip_travel`: the same excitations drive a forward (quasi-static) simulation of any
    model variant: the pre-op model, the post-op model without fibrosis, and the post-op model
    with fibrosis of a given extent and stiffness factor (:func:`with_fibrosis`).
-3. The travelled distance of a variant in a maneuver is the distance between its tip at
-   equilibrium under the maneuver's excitations and its own rest tip (gravity only, same
-   fibrosis), m. :func:`asymmetry` compares the left and right maneuvers.
+3. The travelled distance of a variant in a maneuver is how far its tip moves in the
+   maneuver's direction (the pre-op target's, from the pre-op rest tip), from its own rest
+   tip (gravity only, same fibrosis) to its equilibrium under the maneuver's excitations, m:
+   the paper measured "the maximum distance of the tongue tip ... in the pre-determined
+   directions" (Figure 10). The straight-line displacement and the deviation off the
+   direction are kept beside it (:class:`TipTravel`). :func:`asymmetry` compares the left
+   and right maneuvers.
 
 :func:`run_maneuvers` does all of it, with the solves that don't need each other's results
 side by side (:mod:`sim.tasks`): the inverse solves (a mirrored maneuver waits for its twin),
@@ -125,25 +129,27 @@ class ActivationPattern:
 
 @dataclass(frozen=True)
 class TipTravel:
-    """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m, ``distance`` m between
-    them (the travelled distance), ``along`` m: its component along the maneuver's direction
-    (the pre-op target's, negative when the tip went the other way), Newton ``iterations``
-    of the forward solve. :attr:`off` is the rest, the tip's deviation from that direction:
-    a travelled distance can grow while the reach along the direction shrinks."""
+    """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m; ``distance`` m, the
+    travelled distance: the displacement ``tip - rest_tip`` along the maneuver's direction
+    (the pre-op target's; negative when the tip went the other way), as the paper measured
+    its Figure 10; ``displacement`` m, the straight-line distance between the two tips;
+    Newton ``iterations`` of the forward solve. :attr:`off` is the rest of the displacement,
+    the tip's deviation from the direction: a tip that moves crooked is displaced further
+    than it travels in the maneuver's direction."""
 
     maneuver: str
     variant: str
     rest_tip: np.ndarray
     tip: np.ndarray
     distance: float
-    along: float
+    displacement: float
     iterations: int
 
     @property
     def off(self) -> float:
         """Distance of the tip from the line through its rest position along the maneuver's
-        direction, m: sqrt(distance² - along²)."""
-        return float(np.sqrt(max(self.distance**2 - self.along**2, 0.0)))
+        direction, m: sqrt(displacement² - distance²)."""
+        return float(np.sqrt(max(self.displacement**2 - self.distance**2, 0.0)))
 
     @staticmethod
     def of(pattern: ActivationPattern, variant: str, rest_tip, tip, iterations: int) -> TipTravel:
@@ -152,7 +158,7 @@ class TipTravel:
         n = float(np.linalg.norm(direction))
         along = float(d @ direction / n) if n > 0 else 0.0
         return TipTravel(
-            pattern.maneuver, variant, rest_tip, tip, float(np.linalg.norm(d)), along, iterations
+            pattern.maneuver, variant, rest_tip, tip, along, float(np.linalg.norm(d)), iterations
         )
 
     def to_json(self) -> dict:
@@ -160,7 +166,7 @@ class TipTravel:
             "rest_tip_mm": (self.rest_tip / MM).tolist(),
             "tip_mm": (self.tip / MM).tolist(),
             "travelled_distance_mm": float(self.distance / MM),
-            "along_direction_mm": float(self.along / MM),
+            "tip_displacement_mm": float(self.displacement / MM),
             "off_direction_mm": float(self.off / MM),
             "iterations": int(self.iterations),
         }
@@ -182,22 +188,28 @@ class ManeuverResult:
         return tuple(p.maneuver for p in self.patterns)
 
     def distance(self, maneuver: str, variant: str) -> float:
-        """Travelled distance, m."""
+        """Travelled distance in the maneuver's direction, m."""
         for t in self.travel:
             if t.maneuver == maneuver and t.variant == variant:
                 return t.distance
         raise KeyError(f"no result for maneuver {maneuver!r} on variant {variant!r}")
 
     def distances_mm(self) -> dict[str, dict[str, float]]:
-        """maneuver -> variant -> travelled distance, mm (the paper's Figure 10)."""
-        return {
-            m: {v: float(self.distance(m, v) / MM) for v in self.variants} for m in self.maneuvers
-        }
+        """maneuver -> variant -> travelled distance in the maneuver's direction, mm (the
+        paper's Figure 10)."""
+        return self._mm("distance")
 
-    def reach_mm(self) -> dict[str, dict[str, float]]:
-        """maneuver -> variant -> the travel's part along the maneuver's direction, mm."""
-        along = {(t.maneuver, t.variant): t.along for t in self.travel}
-        return {m: {v: float(along[m, v] / MM) for v in self.variants} for m in self.maneuvers}
+    def displacements_mm(self) -> dict[str, dict[str, float]]:
+        """maneuver -> variant -> the tip's straight-line displacement, mm."""
+        return self._mm("displacement")
+
+    def deviations_mm(self) -> dict[str, dict[str, float]]:
+        """maneuver -> variant -> the tip's deviation off the maneuver's direction, mm."""
+        return self._mm("off")
+
+    def _mm(self, quantity: str) -> dict[str, dict[str, float]]:
+        got = {(t.maneuver, t.variant): getattr(t, quantity) for t in self.travel}
+        return {m: {v: float(got[m, v] / MM) for v in self.variants} for m in self.maneuvers}
 
     def to_json(self) -> dict:
         return {
@@ -373,7 +385,7 @@ def tip_travel(
     start: np.ndarray | None = None,
     gravity: bool = True,
 ) -> tuple[TipTravel, np.ndarray]:
-    """The tip's travelled distance on ``tongue`` (with ``fibrosis_scale`` (E,), if any)
+    """The tip's travel (:class:`TipTravel`) on ``tongue`` (with ``fibrosis_scale`` (E,), if any)
     under the pattern's excitations, and the equilibrium positions (N, 3) m. ``rest``: the
     variant's (rest tip, rest positions) if already known (:func:`rest_tip`). The forward
     solve starts from ``start`` (a guess near the solution, e.g. a similar variant's

@@ -230,12 +230,12 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
         fib = with_fibrosis(postop, FibrosisVariant(14e-3, factor))
         scale = fib.fibrosis_scale()
         travel, x = tip_travel(model, pattern, "v", scale, rest_tip(model, scale))
-        distances.append(travel.distance)
-        assert travel.distance > 1e-3
+        distances.append(travel.displacement)  # (the pattern has no direction)
+        assert travel.displacement > 1e-3
     assert distances[0] > distances[1] > distances[2]
     # factor 1 is the same model as no fibrosis at all
     plain, _ = tip_travel(model, pattern, "postop")
-    np.testing.assert_allclose(distances[0], plain.distance, rtol=1e-6)
+    np.testing.assert_allclose(distances[0], plain.displacement, rtol=1e-6)
     # a warm start from another solution reaches the same equilibrium
     u = model.excitation_vector(pattern.excitations)
     again = equilibrium(model, u, fib.fibrosis_scale(), start=x)
@@ -273,8 +273,10 @@ def test_without_gravity_the_rest_is_the_mesh_and_travel_starts_there(coarse_mod
         "forward", {"GGP": 0.3}, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, "reached", 0, 0.0
     )
     travel, x = tip_travel(model, pattern, "v", gravity=False)
-    np.testing.assert_allclose(travel.distance, np.linalg.norm(model.tip_position(x) - tip_mesh))
-    assert travel.distance > 1e-3
+    np.testing.assert_allclose(
+        travel.displacement, np.linalg.norm(model.tip_position(x) - tip_mesh)
+    )
+    assert travel.displacement > 1e-3
 
 
 def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
@@ -339,7 +341,10 @@ def test_a_cancel_during_the_forward_solves_stops_them(coarse_models):
     assert forward == ["forward simulation: postop, at rest done"]
 
 
-def test_tip_travel_splits_into_reach_along_and_deviation_off_the_direction():
+def test_travelled_distance_is_along_the_direction_and_the_deviation_is_off_it():
+    """The travelled distance is the tip's displacement projected on the maneuver's direction
+    (the paper measured Figure 10 "in the pre-determined directions"); the deviation is the
+    rest of the displacement (Pythagoras)."""
     from sim.maneuvers import ActivationPattern, TipTravel
 
     rest = np.array([0.05, 0.0, 0.09])
@@ -347,15 +352,26 @@ def test_tip_travel_splits_into_reach_along_and_deviation_off_the_direction():
         "forward", {}, rest, rest + [-8e-3, 0, 0], rest + [-8e-3, 0, 0], 0.0, "reached", 0, 0.0
     )
     straight = TipTravel.of(pattern, "v", rest, rest + [-5e-3, 0, 0], 1)
-    np.testing.assert_allclose([straight.along, straight.off], [5e-3, 0.0], atol=1e-15)
+    np.testing.assert_allclose(
+        [straight.distance, straight.displacement, straight.off], [5e-3, 5e-3, 0.0], atol=1e-15
+    )
     sideways = TipTravel.of(pattern, "v", rest, rest + [0, 3e-3, -4e-3], 1)
-    np.testing.assert_allclose([sideways.distance, sideways.along, sideways.off], [5e-3, 0, 5e-3])
+    np.testing.assert_allclose(
+        [sideways.distance, sideways.displacement, sideways.off], [0, 5e-3, 5e-3], atol=1e-15
+    )
     back = TipTravel.of(pattern, "v", rest, rest + [2e-3, 1e-3, 0], 1)  # the other way
-    np.testing.assert_allclose([back.along, back.off], [-2e-3, 1e-3], atol=1e-15)
+    np.testing.assert_allclose([back.distance, back.off], [-2e-3, 1e-3], atol=1e-15)
     # measured from the variant's own rest tip, not the pre-op one
     moved = TipTravel.of(pattern, "v", rest + [1e-3, 2e-3, 0], rest + [-2e-3, 6e-3, 0], 1)
-    np.testing.assert_allclose([moved.along, moved.off], [3e-3, 4e-3], atol=1e-15)
-    assert moved.to_json()["off_direction_mm"] == pytest.approx(4.0)
+    np.testing.assert_allclose([moved.distance, moved.off], [3e-3, 4e-3], atol=1e-15)
+    got = moved.to_json()
+    np.testing.assert_allclose(
+        [got[k] for k in ("travelled_distance_mm", "tip_displacement_mm", "off_direction_mm")],
+        [3.0, 5.0, 4.0],
+        atol=1e-12,
+    )
+    # a crooked tip is displaced further than it travels in the direction
+    assert moved.displacement > moved.distance
 
 
 @pytest.fixture(scope="module")
@@ -378,10 +394,6 @@ def evaluated(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text())
 
 
-#: maneuvers in which fibrosis lets the tip travel a little further (known disagreement below)
-FIBROSIS_HELPS = ("forward",)
-
-
 def test_evaluate_travelled_distances(evaluated):
     _, results = evaluated
     man = results["maneuvers"]
@@ -389,8 +401,8 @@ def test_evaluate_travelled_distances(evaluated):
     for name, row in man.items():
         assert list(row) == ["preop"] + PAPER_VARIANTS, name
         assert all(v > 0 for v in row.values()), (name, row)
-        if name not in FIBROSIS_HELPS:
-            assert row["postop"] >= row["14mm_x24"], (name, row)
+        # the issue's test: fibrosis does not let the tip travel further in any maneuver
+        assert row["postop"] >= row["14mm_x24"], (name, row)
         # the pre-op model reaches the target: 8 mm from rest
         np.testing.assert_allclose(row["preop"], 8.0, atol=0.2)
     for name, inv in results["inverse"].items():
@@ -401,31 +413,21 @@ def test_evaluate_travelled_distances(evaluated):
     np.testing.assert_allclose(results["asymmetry"]["preop"]["left_minus_right_mm"], 0.0, atol=0.01)
     for name, row in results["travel"].items():
         for variant, t in row.items():
-            # the reach along the direction and the deviation off it make up the distance
+            assert t["travelled_distance_mm"] == man[name][variant]
+            # the travel along the direction and the deviation off it make up the displacement
             np.testing.assert_allclose(
-                np.hypot(t["along_direction_mm"], t["off_direction_mm"]),
-                man[name][variant],
+                np.hypot(t["travelled_distance_mm"], t["off_direction_mm"]),
+                t["tip_displacement_mm"],
                 rtol=1e-9,
             )
-            assert t["along_direction_mm"] > 0, (name, variant, t)
+            np.testing.assert_allclose(
+                t["tip_displacement_mm"],
+                np.linalg.norm(np.subtract(t["tip_mm"], t["rest_tip_mm"])),
+                rtol=1e-9,
+            )
         # the pre-op tip goes where the inverse sent it: no deviation beyond its residual
         inv = results["inverse"][name]
         assert row["preop"]["off_direction_mm"] <= inv["residual_mm"] + 1e-6, (name, row)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="known disagreement: in our model fibrosis near the right lateral border lets the tip "
-    "travel further in the forward protrusion (at 141 mm^3: 8.89 mm without fibrosis, 9.19 mm at "
-    "14 mm x 24; at 16 mm^3 7.89 and 8.44 mm). The extra travel is deviation towards the "
-    "resected side and down; the reach along the protrusion falls (141 mm^3: 8.32 -> 7.46 mm; "
-    "README). The brief expects no more travel than without fibrosis",
-)
-@pytest.mark.parametrize("maneuver", FIBROSIS_HELPS)
-def test_no_fibrosis_moves_at_least_as_far_as_14mm_x24_where_fibrosis_helps(evaluated, maneuver):
-    _, results = evaluated
-    row = results["maneuvers"][maneuver]
-    assert row["postop"] >= row["14mm_x24"], row
 
 
 def test_evaluate_surgery_checks(evaluated):
@@ -461,14 +463,14 @@ def test_evaluate_writes_report_csv_and_meshes(evaluated):
     )
     detail = r["travel"]["left"]["14mm_x24"]
     np.testing.assert_allclose(
-        [float(left[k]) for k in ("along_direction_mm", "off_direction_mm")],
-        [detail["along_direction_mm"], detail["off_direction_mm"]],
+        [float(left[k]) for k in ("tip_displacement_mm", "off_direction_mm")],
+        [detail["tip_displacement_mm"], detail["off_direction_mm"]],
         atol=1e-4,
     )
     np.testing.assert_allclose(
         [float(left[f"tip_{a}_mm"]) for a in "xyz"], detail["tip_mm"], atol=1e-4
     )
-    assert "Reach along the maneuver" in page and "Deviation off the maneuver" in page
+    assert "Straight-line displacement of the tip" in page and "Deviation off the maneuver" in page
     post = trimesh.load(out / "meshes" / "postop_surface.stl", force="mesh")
     assert post.is_watertight
     # files are in millimetres

@@ -95,5 +95,5 @@ def test_a_post_op_model_of_the_untouched_rest_shape_is_the_pre_op_model():
     pattern = ActivationPattern("up", {"GGA": 0.2, "TRANS": 0.2}, z, z, z, 0.0, "reached", 0, 0.0)
     a, _ = tip_travel(preop, pattern, "preop", None, rest_tip(preop))
     b, _ = tip_travel(again, pattern, "again", None, rest_tip(again))
-    assert a.distance > 1e-3
-    np.testing.assert_allclose(b.distance, a.distance, rtol=1e-9)
+    assert a.displacement > 1e-3  # (the pattern has no direction: its distance along it is 0)
+    np.testing.assert_allclose(b.displacement, a.displacement, rtol=1e-9)

@@ -140,10 +140,11 @@ def test_maneuvers_step_and_session_report(planned):
             assert list(row) == ["preop", "postop", "14mm_x24"]
             assert all(v > 0 for v in row.values())
             assert row["postop"] >= row["14mm_x24"]
-        for name, reach in summary["reach_along_direction_mm"].items():
-            # a projection of the travel: never longer, and the pre-op tip goes straight
-            assert all(0 < reach[v] <= d[name][v] + 1e-9 for v in reach), (name, reach)
-            np.testing.assert_allclose(reach["preop"], d[name]["preop"], rtol=0.01)
+        for name, shift in summary["tip_displacement_mm"].items():
+            # the travel is the displacement's projection: never longer, and the pre-op tip
+            # goes straight
+            assert all(d[name][v] <= shift[v] + 1e-9 for v in shift), (name, shift)
+            np.testing.assert_allclose(shift["preop"], d[name]["preop"], rtol=0.01)
         results, html = session_report(s)
         assert results["maneuvers"] == d
         assert results["asymmetry"] == summary["asymmetry"]

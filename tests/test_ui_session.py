@@ -326,12 +326,14 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
     assert image.reshape(-1, 3).std(axis=0).min() > 10  # bars, not a blank image
     tables = [table_rows(t) for t in p.table.content.split("<table")[1:]]
-    assert len(tables) == 2  # the travelled distance, then its reach along the direction
+    assert len(tables) == 2  # the travelled distance, then the deviation off the direction
     assert all(t[0] == ["variant", "left"] for t in tables)
     assert [r[0] for r in tables[0][1:]] == ["preop", "postop", "7mm_x6"]
-    shown, reach = ([float(r[1]) for r in t[1:]] for t in tables)
+    shown, off = ([float(r[1]) for r in t[1:]] for t in tables)
     np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
-    assert np.all(np.asarray(reach) <= np.asarray(shown) + 0.1) and min(reach) > 0
+    displacement = view.session.state()["steps"][-1]["summary"]["tip_displacement_mm"]["left"]
+    # the deviation is the displacement's part off the direction (Pythagoras, to the rounding)
+    np.testing.assert_allclose(np.hypot(shown, off), list(displacement.values()), atol=0.1)
     assert p.run_maneuvers.disabled  # done: undo to run them again
     assert not notes, notes
 

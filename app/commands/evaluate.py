@@ -114,7 +114,7 @@ def run(args) -> int:
     man = evaluation.values["maneuvers"]
     distances = man.distances_mm()
     width = max(len(v) for v in man.variants)
-    print("  travelled distance (mm):")
+    print("  travelled distance in the maneuver's direction (mm):")
     print("    " + " " * 11 + "".join(f"{v:>{width + 1}}" for v in man.variants))
     for m, row in distances.items():
         print(f"    {m:<11}" + "".join(f"{row[v]:>{width + 1}.1f}" for v in man.variants))

@@ -113,7 +113,7 @@ def summarize(result) -> dict:
     return {
         "warnings": warnings_of(result),
         "travelled_distance_mm": result.distances_mm(),
-        "reach_along_direction_mm": result.reach_mm(),
+        "tip_displacement_mm": result.displacements_mm(),
         "asymmetry": result.to_json()["asymmetry"],
         "inverse": {
             p.maneuver: {"residual_mm": float(p.residual / MM), "status": p.status}

@@ -862,7 +862,7 @@ class TabView:
                 "<i>7mm_x6</i>: with fibrosis 7 mm around the wound, 6 times as stiff (the "
                 "paper's six variants, and the planned one where it is another).</p>",
                 travel_table(distances),
-                travel_table(result.reach_mm(), "Reach along the maneuver's direction, mm"),
+                travel_table(result.deviations_mm(), "Deviation off the maneuver's direction, mm"),
                 *(
                     f'<p style="font-size:0.8em"><b>Check:</b> {html.escape(w)}.</p>'
                     for w in warnings
@@ -1326,9 +1326,9 @@ def readable_error(job: dict) -> str:
 
 def travel_table(
     distances: dict[str, dict[str, float]],
-    title: str = "Travelled distance of the tongue tip, mm",
+    title: str = "Travelled distance of the tongue tip in the maneuver's direction, mm",
 ) -> str:
-    """An HTML table of the travelled distance (or another value, mm) per model variant (rows)
+    """An HTML table of the travelled distance (or another quantity, mm) per model variant (rows)
     and maneuver (columns), in a box that scrolls sideways where the panel is too narrow
     (nine variants as columns ran out of it, the stiffest fibrosis hidden)."""
     maneuvers = list(distances)
