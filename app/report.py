@@ -59,9 +59,9 @@ def travel_chart_png(
     legend_columns: int = 4,
 ) -> bytes:
     """Grouped bar chart of the tip's travelled distance in each maneuver's direction (mm) per
-    maneuver and model variant
-    (the paper's Figure 10); ``figsize`` in inches (the report's default; the UI's panel
-    takes a narrower one, so that its words stay readable at the panel's width)."""
+    maneuver and model variant (the paper's Figure 10); ``figsize`` in inches (the report's
+    default; the UI's panel takes a narrower one, so that its words stay readable at the
+    panel's width)."""
     from matplotlib import colormaps
 
     names = list(maneuvers)
@@ -144,8 +144,8 @@ def _travel_row(travel: Mapping | None) -> list[str]:
 def results_csv(results: Mapping) -> str:
     """One row per maneuver and variant: travelled distance in the maneuver's direction, the
     tip's straight-line displacement, its deviation off the direction and the final tip
-    position, mm (the last five from
-    ``results["travel"]``, left empty where it has no entry)."""
+    position, mm (the last five from ``results["travel"]``, left empty where it has no
+    entry)."""
     out = io.StringIO()
     writer = csv.writer(out)
     writer.writerow(["maneuver", "variant", *CSV_QUANTITIES])

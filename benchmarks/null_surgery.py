@@ -9,8 +9,9 @@ surface through the post-op model's path (:func:`sim.postop.build_postop`, the m
 carried along), once at rest (``remesh_rest_shape``: must reproduce the pre-op model) and once
 in its equilibrium under gravity (``remesh_settled_shape``: what the paper's method does to
 the untouched tissue), and drives each with the paper's six maneuvers' excitations (inverse
-simulation on the pre-op model). Prints the tip's travelled distance per maneuver and model
-(mm) and the change against the pre-op model (%).
+simulation on the pre-op model). Prints the tip's travelled distance (along the maneuver's
+direction) and its straight-line displacement per maneuver and model (mm), and the travelled
+distance's change against the pre-op model (%).
 
     python benchmarks/null_surgery.py [--element-volume 16]
 """
@@ -59,13 +60,19 @@ def main() -> None:
         models[name] = build_postop(plan, volume, 0.0, 1.0).tongue
     maneuvers, _ = maneuvers_of({"maneuvers": list(PAPER_MANEUVERS), "fibrosis_variants": []})
     patterns = activation_patterns(preop, maneuvers, rest=rest)
-    travel = {
-        pattern.maneuver: {
-            name: float(tip_travel(model, pattern, name, None, rest_tip(model))[0].distance / 1e-3)
-            for name, model in models.items()
-        }
+    rests = {name: rest_tip(model) for name, model in models.items()}
+    moves = {
+        (pattern.maneuver, name): tip_travel(model, pattern, name, None, rests[name])[0]
         for pattern in patterns
+        for name, model in models.items()
     }
+    travel, displacement = (
+        {
+            p.maneuver: {n: float(getattr(moves[p.maneuver, n], q) / 1e-3) for n in models}
+            for p in patterns
+        }
+        for q in ("distance", "displacement")
+    )
     change = {
         m: {name: 100.0 * (d / row["preop"] - 1.0) for name, d in row.items() if name != "preop"}
         for m, row in travel.items()
@@ -77,6 +84,7 @@ def main() -> None:
                 "element_volume_mm3": args.element_volume,
                 "elements": {name: int(m.mesh.element_count) for name, m in models.items()},
                 "travelled_distance_mm": travel,
+                "tip_displacement_mm": displacement,
                 "change_percent": change,
                 "seconds": time.perf_counter() - start,
             },

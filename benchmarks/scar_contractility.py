@@ -5,8 +5,10 @@ non-contractile one (no muscle entries and no activation stiffening in scar elem
 Runs the patient case (``cases/patient_t1_right.json``) through the post-op model and the
 inverse simulation of the chosen maneuvers on the pre-op model, then drives the post-op
 model without fibrosis and with ``--extent`` mm x ``--factor`` fibrosis, both ways. Prints
-the travelled distance per maneuver and model, mm. ``--muscle HG_R=0.1`` (repeatable) adds
-a one-muscle pattern beside the maneuvers; ``--gravity off`` runs rest and maneuvers without
+the travelled distance (along the maneuver's direction) per maneuver and model, and the tip's
+straight-line displacement per pattern and model, mm. ``--muscle HG_R=0.1`` (repeatable) adds
+a one-muscle pattern beside the maneuvers (it has no direction of its own: only its
+displacement is printed); ``--gravity off`` runs rest and maneuvers without
 gravity (every variant then rests in the same shape, the post-op mesh's), ``both`` both ways.
 
     python benchmarks/scar_contractility.py [--element-volume 16] [--extent 14] [--factor 24]
@@ -62,6 +64,7 @@ def main() -> None:
             step["inputs"]["fibrosis_variants"] = []
     evaluation = evaluate_case(case, args.element_volume)
     patterns = list(evaluation.values["maneuvers"].patterns)
+    directed = {p.maneuver for p in patterns}
     for item in args.muscle:
         name, value = item.split("=")
         patterns.append(replace(patterns[0], maneuver=item, excitations={name: float(value)}))
@@ -78,7 +81,8 @@ def main() -> None:
         ),
     }
     runs = {"on": (True,), "off": (False,), "both": (True, False)}[args.gravity]
-    travel = {g: {p.maneuver: {} for p in patterns} for g in runs}
+    travel = {g: {p.maneuver: {} for p in patterns if p.maneuver in directed} for g in runs}
+    displacement = {g: {p.maneuver: {} for p in patterns} for g in runs}
     rest_tips = {g: {} for g in runs}
     for gravity in runs:
         for name, (tongue, s) in models.items():
@@ -86,7 +90,9 @@ def main() -> None:
             rest_tips[gravity][name] = (rest[0] / 1e-3).round(3).tolist()
             for pattern in patterns:
                 t, _ = tip_travel(tongue, pattern, name, s, rest, gravity=gravity)
-                travel[gravity][pattern.maneuver][name] = float(t.distance / 1e-3)
+                displacement[gravity][pattern.maneuver][name] = float(t.displacement / 1e-3)
+                if pattern.maneuver in directed:
+                    travel[gravity][pattern.maneuver][name] = float(t.distance / 1e-3)
     label = {True: "with_gravity", False: "without_gravity"}
     print(
         json.dumps(
@@ -96,6 +102,7 @@ def main() -> None:
                 "scar_elements": int(scarred.fibrosis.sum()),
                 "scar_muscle_entries": int(scarred.fibrosis[postop.tongue.fibres.element].sum()),
                 "travelled_distance_mm": {label[g]: v for g, v in travel.items()},
+                "tip_displacement_mm": {label[g]: v for g, v in displacement.items()},
                 "rest_tip_mm": {label[g]: v for g, v in rest_tips.items()},
                 "seconds": time.perf_counter() - start,
             },
