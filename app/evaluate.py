@@ -200,6 +200,16 @@ def warnings_of(values: Mapping[str, Any]) -> list[str]:
     )
 
 
+#: what results.json's travel quantities are (they are in it, for a reader without this code)
+MEASURES = {
+    "maneuvers": "the tongue tip's travelled distance, mm: its displacement from its own rest "
+    "position along the maneuver's direction (the pre-op target's), as the paper measured "
+    "Figure 10; negative where the tip went the other way",
+    "straight_line_mm": "the length of the tip's displacement from its rest position, mm",
+    "off_direction_mm": "the displacement's part off the maneuver's direction, mm",
+}
+
+
 def results_of(
     name: str, steps: tuple[tuple[str, dict], ...], values: Mapping[str, Any], stages: Mapping
 ) -> dict:
@@ -256,6 +266,7 @@ def results_of(
             "fe_volume_cm3": _cm3(postop.voxel.volume),
         },
         "fibrosis": fibrosis,
+        "measures": MEASURES,
         "maneuvers": man_json["maneuvers"],
         "asymmetry": man_json["asymmetry"],
         "variants": man_json["variants"],

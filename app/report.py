@@ -124,7 +124,7 @@ def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | No
 #: direction, and the final tip position (all mm)
 CSV_QUANTITIES = (
     "travelled_distance_mm",
-    "tip_displacement_mm",
+    "straight_line_mm",
     "off_direction_mm",
     "tip_x_mm",
     "tip_y_mm",
@@ -137,7 +137,7 @@ def _travel_row(travel: Mapping | None) -> list[str]:
     details)."""
     if not travel:
         return [""] * (len(CSV_QUANTITIES) - 1)
-    parts = [travel["tip_displacement_mm"], travel["off_direction_mm"], *travel["tip_mm"]]
+    parts = [travel["straight_line_mm"], travel["off_direction_mm"], *travel["tip_mm"]]
     return [f"{v:.4f}" for v in parts]
 
 
@@ -165,7 +165,7 @@ def _direction_tables(results: Mapping, variants: list[str]) -> str:
         return ""
     html_parts = []
     for key, title in (
-        ("tip_displacement_mm", "Straight-line displacement of the tip (mm)"),
+        ("straight_line_mm", "Straight-line displacement of the tip (mm)"),
         ("off_direction_mm", "Deviation off the maneuver's direction (mm)"),
     ):
         rows = [

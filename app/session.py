@@ -363,7 +363,7 @@ class Session:
         self._clock = manager._clock
         self._last_used = self._clock()
         self._lock = threading.RLock()
-        self._records: list[StepRecord] = self._store.steps(session_id)
+        self._records: list[StepRecord] = [self._as_now(r) for r in self._store.steps(session_id)]
         self._values: list[Any] = []
         self._revision = 0
         self._active: Job | None = None
@@ -694,6 +694,15 @@ class Session:
         no longer holds the plan then (a caller polling the job saw it done and may go on)."""
         job = self._active
         return job if job is not None and not job.finished else None
+
+    def _as_now(self, record: StepRecord) -> StepRecord:
+        """A stored record with its summary as this version states it
+        (:meth:`StepSpec.saved_summary`; the store keeps what was saved)."""
+        spec = self._spec_by_name.get(record.name)
+        summary = record.summary if spec is None else spec.saved_summary(record.summary)
+        if summary is record.summary:
+            return record
+        return StepRecord(record.name, record.inputs, summary)
 
     def _check_idle(self) -> None:
         job = self._busy_with()

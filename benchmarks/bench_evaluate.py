@@ -53,7 +53,11 @@ def main() -> None:
                 "median_seconds": statistics.median(totals),
                 "seconds": totals,
                 "stages_seconds": [r["stages"] for _, r in runs],
-                "travelled_distance_mm": last["maneuvers"],
+                "travelled_distance_mm": last["maneuvers"],  # along the direction
+                "straight_line_mm": {
+                    m: {v: t["straight_line_mm"] for v, t in row.items()}
+                    for m, row in last["travel"].items()
+                },
                 "goal_seconds": 180.0 if args.element_volume == 16.0 else None,
                 "parallel_solves": solve_workers(),
                 "machine_state": watch.record(),

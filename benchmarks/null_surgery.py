@@ -71,7 +71,7 @@ def main() -> None:
             p.maneuver: {n: float(getattr(moves[p.maneuver, n], q) / 1e-3) for n in models}
             for p in patterns
         }
-        for q in ("distance", "displacement")
+        for q in ("distance", "straight_line")
     )
     change = {
         m: {name: 100.0 * (d / row["preop"] - 1.0) for name, d in row.items() if name != "preop"}
@@ -84,7 +84,7 @@ def main() -> None:
                 "element_volume_mm3": args.element_volume,
                 "elements": {name: int(m.mesh.element_count) for name, m in models.items()},
                 "travelled_distance_mm": travel,
-                "tip_displacement_mm": displacement,
+                "straight_line_mm": displacement,
                 "change_percent": change,
                 "seconds": time.perf_counter() - start,
             },

@@ -90,7 +90,7 @@ def main() -> None:
             rest_tips[gravity][name] = (rest[0] / 1e-3).round(3).tolist()
             for pattern in patterns:
                 t, _ = tip_travel(tongue, pattern, name, s, rest, gravity=gravity)
-                displacement[gravity][pattern.maneuver][name] = float(t.displacement / 1e-3)
+                displacement[gravity][pattern.maneuver][name] = float(t.straight_line / 1e-3)
                 if pattern.maneuver in directed:
                     travel[gravity][pattern.maneuver][name] = float(t.distance / 1e-3)
     label = {True: "with_gravity", False: "without_gravity"}
@@ -102,7 +102,7 @@ def main() -> None:
                 "scar_elements": int(scarred.fibrosis.sum()),
                 "scar_muscle_entries": int(scarred.fibrosis[postop.tongue.fibres.element].sum()),
                 "travelled_distance_mm": {label[g]: v for g, v in travel.items()},
-                "tip_displacement_mm": {label[g]: v for g, v in displacement.items()},
+                "straight_line_mm": {label[g]: v for g, v in displacement.items()},
                 "rest_tip_mm": {label[g]: v for g, v in rest_tips.items()},
                 "seconds": time.perf_counter() - start,
             },

@@ -132,33 +132,42 @@ class TipTravel:
     """One maneuver on one variant: ``rest_tip`` and ``tip`` (3,) m; ``distance`` m, the
     travelled distance: the displacement ``tip - rest_tip`` along the maneuver's direction
     (the pre-op target's; negative when the tip went the other way), as the paper measured
-    its Figure 10; ``displacement`` m, the straight-line distance between the two tips;
-    Newton ``iterations`` of the forward solve. :attr:`off` is the rest of the displacement,
-    the tip's deviation from the direction: a tip that moves crooked is displaced further
-    than it travels in the maneuver's direction."""
+    its Figure 10; ``straight_line`` m, the length of that displacement; ``off`` m, its part
+    off the direction (the tip's deviation: a tip that moves crooked is displaced further
+    than it travels in the maneuver's direction); Newton ``iterations`` of the forward
+    solve."""
 
     maneuver: str
     variant: str
     rest_tip: np.ndarray
     tip: np.ndarray
     distance: float
-    displacement: float
+    straight_line: float
+    off: float
     iterations: int
-
-    @property
-    def off(self) -> float:
-        """Distance of the tip from the line through its rest position along the maneuver's
-        direction, m: sqrt(displacement² - distance²)."""
-        return float(np.sqrt(max(self.displacement**2 - self.distance**2, 0.0)))
 
     @staticmethod
     def of(pattern: ActivationPattern, variant: str, rest_tip, tip, iterations: int) -> TipTravel:
-        d = np.asarray(tip) - np.asarray(rest_tip)
-        direction = pattern.target - pattern.rest_tip
+        """Raises :class:`ManeuverError` when the pattern has no direction (its target is its
+        rest tip)."""
+        d = np.asarray(tip, dtype=float) - np.asarray(rest_tip, dtype=float)
+        direction = np.asarray(pattern.target, dtype=float) - pattern.rest_tip
         n = float(np.linalg.norm(direction))
-        along = float(d @ direction / n) if n > 0 else 0.0
+        if not n > 0:
+            raise ManeuverError(
+                f"maneuver {pattern.maneuver!r} has no direction: its target is its rest tip"
+            )
+        unit = direction / n
+        along = float(d @ unit)
         return TipTravel(
-            pattern.maneuver, variant, rest_tip, tip, along, float(np.linalg.norm(d)), iterations
+            pattern.maneuver,
+            variant,
+            rest_tip,
+            tip,
+            along,
+            float(np.linalg.norm(d)),
+            float(np.linalg.norm(d - along * unit)),
+            iterations,
         )
 
     def to_json(self) -> dict:
@@ -166,7 +175,7 @@ class TipTravel:
             "rest_tip_mm": (self.rest_tip / MM).tolist(),
             "tip_mm": (self.tip / MM).tolist(),
             "travelled_distance_mm": float(self.distance / MM),
-            "tip_displacement_mm": float(self.displacement / MM),
+            "straight_line_mm": float(self.straight_line / MM),
             "off_direction_mm": float(self.off / MM),
             "iterations": int(self.iterations),
         }
@@ -199,9 +208,9 @@ class ManeuverResult:
         paper's Figure 10)."""
         return self._mm("distance")
 
-    def displacements_mm(self) -> dict[str, dict[str, float]]:
-        """maneuver -> variant -> the tip's straight-line displacement, mm."""
-        return self._mm("displacement")
+    def straight_lines_mm(self) -> dict[str, dict[str, float]]:
+        """maneuver -> variant -> the length of the tip's displacement, mm."""
+        return self._mm("straight_line")
 
     def deviations_mm(self) -> dict[str, dict[str, float]]:
         """maneuver -> variant -> the tip's deviation off the maneuver's direction, mm."""

@@ -222,20 +222,24 @@ def test_fibrosis_grows_with_extent_and_only_slows_the_tip(coarse_models):
         for e in (0, 7e-3, 14e-3, 21e-3)
     ]
     assert counts[0] == 0 and all(b > a for a, b in zip(counts, counts[1:], strict=False))
-    pattern = ActivationPattern(
-        "forward", {"GGP": 0.3}, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, "reached", 0, 0.0
-    )
-    distances = []
+    forward = np.array([-8e-3, 0.0, 0.0])  # the protrusion's direction: -x
+    z = np.zeros(3)
+    pattern = ActivationPattern("forward", {"GGP": 0.3}, z, forward, z, 0.0, "reached", 0, 0.0)
+    travels = []
     for factor in (1.0, 6.0, 24.0):
         fib = with_fibrosis(postop, FibrosisVariant(14e-3, factor))
         scale = fib.fibrosis_scale()
         travel, x = tip_travel(model, pattern, "v", scale, rest_tip(model, scale))
-        distances.append(travel.displacement)  # (the pattern has no direction)
-        assert travel.displacement > 1e-3
-    assert distances[0] > distances[1] > distances[2]
+        travels.append(travel)
+        assert travel.distance > 1e-3
+    # the stiffer the scar, the shorter the tip's displacement. (Its part along a fixed
+    # direction need not shrink: the scar also turns the tip, here towards -x, whose travel
+    # rises 5.24 -> 5.57 mm while the straight line falls.)
+    a, b, c = (t.straight_line for t in travels)
+    assert a > b > c, (a, b, c)
     # factor 1 is the same model as no fibrosis at all
     plain, _ = tip_travel(model, pattern, "postop")
-    np.testing.assert_allclose(distances[0], plain.displacement, rtol=1e-6)
+    np.testing.assert_allclose(travels[0].distance, plain.distance, rtol=1e-6)
     # a warm start from another solution reaches the same equilibrium
     u = model.excitation_vector(pattern.excitations)
     again = equilibrium(model, u, fib.fibrosis_scale(), start=x)
@@ -269,14 +273,16 @@ def test_without_gravity_the_rest_is_the_mesh_and_travel_starts_there(coarse_mod
         np.testing.assert_array_equal(tip, tip_mesh)
     sagged, _ = rest_tip(model)
     assert sagged[2] < tip_mesh[2] - 1e-3  # gravity acts along -z: the tip sags by over 1 mm
+    z = np.zeros(3)
     pattern = ActivationPattern(
-        "forward", {"GGP": 0.3}, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, "reached", 0, 0.0
+        "forward", {"GGP": 0.3}, z, np.array([-8e-3, 0, 0]), z, 0.0, "reached", 0, 0.0
     )
     travel, x = tip_travel(model, pattern, "v", gravity=False)
     np.testing.assert_allclose(
-        travel.displacement, np.linalg.norm(model.tip_position(x) - tip_mesh)
+        travel.straight_line, np.linalg.norm(model.tip_position(x) - tip_mesh)
     )
-    assert travel.displacement > 1e-3
+    np.testing.assert_allclose(travel.distance, tip_mesh[0] - model.tip_position(x)[0])
+    assert travel.distance > 1e-3
 
 
 def test_maneuvers_side_by_side_equal_one_at_a_time(coarse_models):
@@ -353,11 +359,11 @@ def test_travelled_distance_is_along_the_direction_and_the_deviation_is_off_it()
     )
     straight = TipTravel.of(pattern, "v", rest, rest + [-5e-3, 0, 0], 1)
     np.testing.assert_allclose(
-        [straight.distance, straight.displacement, straight.off], [5e-3, 5e-3, 0.0], atol=1e-15
+        [straight.distance, straight.straight_line, straight.off], [5e-3, 5e-3, 0.0], atol=1e-15
     )
     sideways = TipTravel.of(pattern, "v", rest, rest + [0, 3e-3, -4e-3], 1)
     np.testing.assert_allclose(
-        [sideways.distance, sideways.displacement, sideways.off], [0, 5e-3, 5e-3], atol=1e-15
+        [sideways.distance, sideways.straight_line, sideways.off], [0, 5e-3, 5e-3], atol=1e-15
     )
     back = TipTravel.of(pattern, "v", rest, rest + [2e-3, 1e-3, 0], 1)  # the other way
     np.testing.assert_allclose([back.distance, back.off], [-2e-3, 1e-3], atol=1e-15)
@@ -366,12 +372,16 @@ def test_travelled_distance_is_along_the_direction_and_the_deviation_is_off_it()
     np.testing.assert_allclose([moved.distance, moved.off], [3e-3, 4e-3], atol=1e-15)
     got = moved.to_json()
     np.testing.assert_allclose(
-        [got[k] for k in ("travelled_distance_mm", "tip_displacement_mm", "off_direction_mm")],
+        [got[k] for k in ("travelled_distance_mm", "straight_line_mm", "off_direction_mm")],
         [3.0, 5.0, 4.0],
         atol=1e-12,
     )
     # a crooked tip is displaced further than it travels in the direction
-    assert moved.displacement > moved.distance
+    assert moved.straight_line > moved.distance
+    # a pattern whose target is its rest tip has no direction to travel in
+    still = ActivationPattern("still", {}, rest, rest, rest, 0.0, "reached", 0, 0.0)
+    with pytest.raises(ManeuverError, match="'still' has no direction"):
+        TipTravel.of(still, "v", rest, rest + [1e-3, 0, 0], 1)
 
 
 @pytest.fixture(scope="module")
@@ -411,17 +421,18 @@ def test_evaluate_travelled_distances(evaluated):
     # the pre-op tongue is mirror-symmetric: left and right mirror each other to the inverse's
     # tolerance (3e-5 mm here; 0.2 mm was allowed while the surface was not symmetric)
     np.testing.assert_allclose(results["asymmetry"]["preop"]["left_minus_right_mm"], 0.0, atol=0.01)
+    assert "along the maneuver's direction" in results["measures"]["maneuvers"]
     for name, row in results["travel"].items():
         for variant, t in row.items():
             assert t["travelled_distance_mm"] == man[name][variant]
             # the travel along the direction and the deviation off it make up the displacement
             np.testing.assert_allclose(
                 np.hypot(t["travelled_distance_mm"], t["off_direction_mm"]),
-                t["tip_displacement_mm"],
+                t["straight_line_mm"],
                 rtol=1e-9,
             )
             np.testing.assert_allclose(
-                t["tip_displacement_mm"],
+                t["straight_line_mm"],
                 np.linalg.norm(np.subtract(t["tip_mm"], t["rest_tip_mm"])),
                 rtol=1e-9,
             )
@@ -463,8 +474,8 @@ def test_evaluate_writes_report_csv_and_meshes(evaluated):
     )
     detail = r["travel"]["left"]["14mm_x24"]
     np.testing.assert_allclose(
-        [float(left[k]) for k in ("tip_displacement_mm", "off_direction_mm")],
-        [detail["tip_displacement_mm"], detail["off_direction_mm"]],
+        [float(left[k]) for k in ("straight_line_mm", "off_direction_mm")],
+        [detail["straight_line_mm"], detail["off_direction_mm"]],
         atol=1e-4,
     )
     np.testing.assert_allclose(

@@ -91,9 +91,11 @@ def test_a_post_op_model_of_the_untouched_rest_shape_is_the_pre_op_model():
     np.testing.assert_array_equal(again.mesh.hexes, preop.mesh.hexes)
     np.testing.assert_allclose(again.mesh.nodes, preop.mesh.nodes, atol=1e-12)
     np.testing.assert_array_equal(again.mesh.fixed, preop.mesh.fixed)
-    z = np.zeros(3)
-    pattern = ActivationPattern("up", {"GGA": 0.2, "TRANS": 0.2}, z, z, z, 0.0, "reached", 0, 0.0)
+    z, up = np.zeros(3), np.array([0.0, 0.0, 8e-3])
+    pattern = ActivationPattern("up", {"GGA": 0.2, "TRANS": 0.2}, z, up, z, 0.0, "reached", 0, 0.0)
     a, _ = tip_travel(preop, pattern, "preop", None, rest_tip(preop))
     b, _ = tip_travel(again, pattern, "again", None, rest_tip(again))
-    assert a.displacement > 1e-3  # (the pattern has no direction: its distance along it is 0)
-    np.testing.assert_allclose(b.displacement, a.displacement, rtol=1e-9)
+    assert a.straight_line > 1e-3
+    np.testing.assert_allclose(
+        [b.distance, b.straight_line], [a.distance, a.straight_line], rtol=1e-9, atol=1e-12
+    )

@@ -33,7 +33,7 @@ def test_csv_has_one_row_per_maneuver_and_variant():
     rows = list(csv.DictReader(io.StringIO(results_csv(_results()))))
     assert len(rows) == 5 * 4
     np.testing.assert_allclose(float(rows[1]["travelled_distance_mm"]), 9.0)
-    assert rows[1]["tip_displacement_mm"] == "" and rows[1]["tip_z_mm"] == ""  # no details
+    assert rows[1]["straight_line_mm"] == "" and rows[1]["tip_z_mm"] == ""  # no details
 
 
 def test_csv_and_page_give_the_displacement_and_deviation_where_given():
@@ -44,7 +44,7 @@ def test_csv_and_page_give_the_displacement_and_deviation_where_given():
                 "rest_tip_mm": [57.0, 0.0, 95.0],
                 "tip_mm": [50.0, 1.5, 93.0],
                 "travelled_distance_mm": 9.0,
-                "tip_displacement_mm": 7.0,
+                "straight_line_mm": 9.34,
                 "off_direction_mm": 2.5,
             }
         }
@@ -53,13 +53,13 @@ def test_csv_and_page_give_the_displacement_and_deviation_where_given():
     rows = {(r["maneuver"], r["variant"]): r for r in csv_rows}
     row = rows[("forward", "postop")]
     np.testing.assert_allclose(
-        [float(row[k]) for k in ("tip_displacement_mm", "off_direction_mm")], [7.0, 2.5]
+        [float(row[k]) for k in ("straight_line_mm", "off_direction_mm")], [9.34, 2.5]
     )
     np.testing.assert_allclose([float(row[f"tip_{a}_mm"]) for a in "xyz"], [50.0, 1.5, 93.0])
     assert rows[("forward", "preop")]["off_direction_mm"] == ""
     page = render_html(results, {})
     assert "Straight-line displacement of the tip (mm)" in page
-    assert "<td>7.0</td>" in page and "<td>2.5</td>" in page
+    assert "<td>9.3</td>" in page and "<td>2.5</td>" in page  # (no other table has them)
 
 
 def test_html_is_self_contained():

@@ -261,7 +261,7 @@ def test_a_newer_summary_with_more_quantities_still_agrees_with_a_saved_one():
     from app.session import _summaries_agree
 
     saved = {"max_gap_mm": 0.128, "knots": [1, 2]}
-    assert _summaries_agree({**saved, "warnings": ["new"], "reach_mm": 3.0}, saved)
+    assert _summaries_agree({**saved, "warnings": ["new"], "displacement_mm": 3.0}, saved)
     assert not _summaries_agree({"max_gap_mm": 0.128}, saved)  # a saved quantity is gone
     assert not _summaries_agree({"max_gap_mm": 0.2, "knots": [1, 2]}, saved)
     assert _summaries_agree({"max_gap_mm": 0.128 * (1 + 1e-9), "knots": [1, 2]}, saved)
@@ -299,6 +299,66 @@ def test_the_plan_file_of_such_a_suture_says_how_it_was_computed(tmp_path):
         assert plan["steps"][1]["inputs"] == {**old, "unload_gravity": False}
         assert plan["steps"][0]["inputs"] == {"element_volume_mm3": 141.0}
         assert store.steps(session_id)[1].inputs == old  # the saved record itself is kept
+    finally:
+        m.close()
+        store.close()
+
+
+def _maneuver_result():
+    """A small maneuvers result (left and right, two variants) with crooked tips."""
+    from sim.maneuvers import ActivationPattern, ManeuverResult, TipTravel
+
+    rest = np.array([0.05, 0.0, 0.09])
+    patterns, travel = [], []
+    for name, sign in (("left", -1.0), ("right", 1.0)):
+        target = rest + [0.0, sign * 8e-3, 0.0]
+        p = ActivationPattern(name, {"GGP_L": 0.1}, rest, target, target, 0.0, "reached", 3, 1.0)
+        patterns.append(p)
+        for variant, tip in (("preop", target), ("postop", rest + [2e-3, sign * 6e-3, -1e-3])):
+            travel.append(TipTravel.of(p, variant, rest, tip, 4))
+    return ManeuverResult(tuple(patterns), tuple(travel), ("preop", "postop"), {})
+
+
+def test_a_maneuvers_summary_saved_with_the_straight_line_measure_reads_as_now(tmp_path):
+    """Before 20 December 2026 the saved maneuvers summary's travelled_distance_mm was the
+    straight-line distance, and reach_along_direction_mm the travel along the direction. A
+    session saved then reads with today's keys and meanings: it says what recomputing it
+    says, and the store keeps what was saved."""
+    from app.session import _summaries_agree
+    from app.steps import maneuvers as maneuvers_step
+    from app.store import StepRecord
+    from sim.maneuvers import asymmetry
+
+    result = _maneuver_result()
+    now = maneuvers_step.summarize(result)
+    old = {
+        "warnings": [],
+        "travelled_distance_mm": result.straight_lines_mm(),
+        "reach_along_direction_mm": result.distances_mm(),
+        "asymmetry": asymmetry(result.straight_lines_mm()),
+        "inverse": now["inverse"],
+    }
+    assert not _summaries_agree(now, old)  # read as it was saved, it disagrees
+    upgraded = maneuvers_step.summary_as_now(old)
+    assert _summaries_agree(now, upgraded) and _summaries_agree(upgraded, now)
+    np.testing.assert_allclose(upgraded["travelled_distance_mm"]["right"]["postop"], 6.0)
+    np.testing.assert_allclose(upgraded["straight_line_mm"]["right"]["postop"], np.sqrt(41.0))
+    assert maneuvers_step.summary_as_now(now) is now  # a current summary is as it is
+
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    try:
+        session_id, token = m.create()
+        records = [
+            StepRecord("preop", {"element_volume_mm3": 141.0}, {}),
+            StepRecord("maneuvers", {}, old),
+        ]
+        store.replace_plan(session_id, records, "old-job")
+        m.close()
+        m = SessionManager(store)  # the session as a later start of the planner reads it
+        shown = m.get(session_id, token).state()["steps"][-1]["summary"]
+        assert shown == upgraded
+        assert store.steps(session_id)[1].summary == old  # the saved record itself is kept
     finally:
         m.close()
         store.close()

@@ -140,7 +140,7 @@ def test_maneuvers_step_and_session_report(planned):
             assert list(row) == ["preop", "postop", "14mm_x24"]
             assert all(v > 0 for v in row.values())
             assert row["postop"] >= row["14mm_x24"]
-        for name, shift in summary["tip_displacement_mm"].items():
+        for name, shift in summary["straight_line_mm"].items():
             # the travel is the displacement's projection: never longer, and the pre-op tip
             # goes straight
             assert all(d[name][v] <= shift[v] + 1e-9 for v in shift), (name, shift)

@@ -331,7 +331,7 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert [r[0] for r in tables[0][1:]] == ["preop", "postop", "7mm_x6"]
     shown, off = ([float(r[1]) for r in t[1:]] for t in tables)
     np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
-    displacement = view.session.state()["steps"][-1]["summary"]["tip_displacement_mm"]["left"]
+    displacement = view.session.state()["steps"][-1]["summary"]["straight_line_mm"]["left"]
     # the deviation is the displacement's part off the direction (Pythagoras, to the rounding)
     np.testing.assert_allclose(np.hypot(shown, off), list(displacement.values()), atol=0.1)
     assert p.run_maneuvers.disabled  # done: undo to run them again

@@ -113,13 +113,31 @@ def summarize(result) -> dict:
     return {
         "warnings": warnings_of(result),
         "travelled_distance_mm": result.distances_mm(),
-        "tip_displacement_mm": result.displacements_mm(),
+        "straight_line_mm": result.straight_lines_mm(),
         "asymmetry": result.to_json()["asymmetry"],
         "inverse": {
             p.maneuver: {"residual_mm": float(p.residual / MM), "status": p.status}
             for p in result.patterns
         },
     }
+
+
+def summary_as_now(summary: dict) -> dict:
+    """A summary saved before the travelled distance was measured along the maneuver's
+    direction (20 December 2026): its ``travelled_distance_mm`` was the straight-line
+    distance and ``reach_along_direction_mm`` the travel along the direction, so both are
+    renamed (and the left-right asymmetry taken from the travel along the direction). A
+    summary older than the reach, or a current one, is returned as it is."""
+    from sim.maneuvers import asymmetry
+
+    if "reach_along_direction_mm" not in summary or "travelled_distance_mm" not in summary:
+        return summary
+    out = {k: v for k, v in summary.items() if k != "reach_along_direction_mm"}
+    out["travelled_distance_mm"] = summary["reach_along_direction_mm"]
+    out["straight_line_mm"] = summary["travelled_distance_mm"]
+    if "asymmetry" in summary:
+        out["asymmetry"] = asymmetry(out["travelled_distance_mm"])
+    return out
 
 
 STEP = module_step(__name__, "Maneuvers", heavy=True)

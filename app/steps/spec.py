@@ -64,11 +64,18 @@ class StepSpec:
     as_computed: Callable[[dict], dict] | None = None
     """Recorded inputs with the values they were computed with filled in for inputs added
     since, whose default differs from what was done before them (None: nothing to fill)."""
+    summary_as_now: Callable[[dict], dict] | None = None
+    """A summary saved by an earlier version, in this version's keys and meanings (None:
+    summaries have not changed)."""
 
     def recorded(self, inputs: dict) -> dict:
         """A record's inputs as they were computed (:attr:`as_computed`), e.g. for a plan file
         that is to replay as it was."""
         return inputs if self.as_computed is None else self.as_computed(inputs)
+
+    def saved_summary(self, summary: dict) -> dict:
+        """A record's saved summary as this version states it (:attr:`summary_as_now`)."""
+        return summary if self.summary_as_now is None else self.summary_as_now(summary)
 
     def artifact(self, name: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.name == name), None)
@@ -111,7 +118,8 @@ def module_step(
     """The :class:`StepSpec` of a step module, built at its end as
     ``STEP = module_step(__name__, title, heavy=...)``: the step is named after the module
     (``app.steps.<name>``, as :func:`app.steps.registry` finds it) and takes the module's
-    ``INPUT_SCHEMA``, ``compute``, ``summarize`` and, if it has one, ``check``."""
+    ``INPUT_SCHEMA``, ``compute``, ``summarize`` and, if it has them, ``check`` and
+    ``summary_as_now``."""
     module = sys.modules[module_name]
     return StepSpec(
         name=module_name.rpartition(".")[2],
@@ -122,6 +130,7 @@ def module_step(
         summarize=module.summarize,
         artifacts=artifacts,
         check=getattr(module, "check", None),
+        summary_as_now=getattr(module, "summary_as_now", None),
     )
 
 

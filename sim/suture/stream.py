@@ -28,10 +28,10 @@ that the post-op model takes as stress-free. The post-op model is built from the
 shape as if it carried no load, and then sags under gravity again, so the settled shape
 itself (the paper's method, ``unload_gravity=False``) would count gravity twice. Measured by
 a null surgery (the pre-op tongue's own gravity-settled shape re-meshed as a post-op model,
-no tissue removed; ``benchmarks/null_surgery.py``): at 16 mm^3 that alone changed the travel
-of the six maneuvers by +5 % (forward) to -25 % (up). With the unloading, the ~2 cm patient
-case's post-op model without fibrosis moves within 6 % of the pre-op model in every maneuver
-(it lost 10-24 % before).
+no tissue removed; ``benchmarks/null_surgery.py``): at 16 mm^3 that alone changes the travel
+of the six maneuvers by +2 % (forward) to -29 % (up) (20 December 2026). With the unloading,
+the ~2 cm patient case's post-op model without fibrosis moves within 8 % of the pre-op model
+in every maneuver (it lost 10-24 % before, 17 December, as straight-line displacements).
 
 Then the remaining hole is closed (:mod:`sim.suture.close`), the muscle field is carried along
 (:mod:`sim.suture.field`) and the FE mesh is discarded.
