@@ -200,11 +200,12 @@ def warnings_of(values: Mapping[str, Any]) -> list[str]:
     )
 
 
-#: what results.json's travel quantities are (they are in it, for a reader without this code)
+#: what results.json's travel quantities are (they are in it, for a reader without this code):
+#: ``maneuvers`` holds the travelled distances, ``travel`` all three per maneuver and variant
 MEASURES = {
-    "maneuvers": "the tongue tip's travelled distance, mm: its displacement from its own rest "
-    "position along the maneuver's direction (the pre-op target's), as the paper measured "
-    "Figure 10; negative where the tip went the other way",
+    "travelled_distance_mm": "the tongue tip's travelled distance, mm: its displacement from "
+    "its own rest position along the maneuver's direction (the pre-op target's), as the paper "
+    "measured Figure 10; negative where the tip went the other way (results.json 'maneuvers')",
     "straight_line_mm": "the length of the tip's displacement from its rest position, mm",
     "off_direction_mm": "the displacement's part off the maneuver's direction, mm",
 }
@@ -351,7 +352,7 @@ def report_html(results: Mapping, values: Mapping[str, Any]) -> str:
     ]
     images = {
         "Pre- and post-operative shapes; grey: delineated area, wound, fibrosis": shapes_png(
-            _mm_views(values, variants)
+            _mm_views(values, variants), side=results.get("resected_side", "left")
         ),
         "Tongue-tip travelled distance in each maneuver's direction, per model variant "
         "(paper Figure 10)": (travel_chart_png(results["maneuvers"])),

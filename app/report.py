@@ -88,18 +88,23 @@ def travel_chart_png(
     return _png(fig)
 
 
-def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> bytes:
+def shapes_png(
+    views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]], side: str = "left"
+) -> bytes:
     """Side-by-side renderings of surfaces: ``views`` maps a title to (vertices mm (V, 3),
-    faces (F, 3), optional per-face bool mask drawn grey, e.g. fibrosis or resection)."""
+    faces (F, 3), optional per-face bool mask drawn grey, e.g. fibrosis or resection), seen
+    from the tongue's ``side`` (``"right"``: y > 0; else the left), lit from that side, so
+    that a wound there is in view."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+    toward = 1.0 if side == "right" else -1.0  # the viewer's side, along y
     fig = _figure(figsize=(4.5 * len(views), 4.5))
     for i, (title, (v, f, grey)) in enumerate(views.items()):
         ax = fig.add_subplot(1, len(views), i + 1, projection="3d")
         tri = v[f]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        light = np.clip(normals @ np.array([-0.4, 0.5, 0.75]), 0.15, 1.0)[:, None]
+        light = np.clip(normals @ np.array([-0.4, 0.5 * toward, 0.75]), 0.15, 1.0)[:, None]
         base = np.where(
             (grey if grey is not None else np.zeros(len(f), bool))[:, None],
             np.array([[0.55, 0.55, 0.55]]),
@@ -111,7 +116,7 @@ def shapes_png(views: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | No
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[1] - r, c[1] + r)
         ax.set_zlim(c[2] - r, c[2] + r)
-        ax.view_init(elev=25, azim=-60)
+        ax.view_init(elev=25, azim=60 * toward)
         ax.set_title(title)
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
@@ -182,6 +187,12 @@ def _direction_tables(results: Mapping, variants: list[str]) -> str:
     )
 
 
+def _signed(value: float) -> str:
+    """+1.2 / -1.2 mm to one decimal, and 0.0 for what rounds to zero (not -0.0)."""
+    text = f"{value:+.1f}"
+    return "0.0" if float(text) == 0.0 else text
+
+
 def _warnings_html(warnings: list[str]) -> str:
     """A box listing what to check in this prediction, or nothing."""
     if not warnings:
@@ -210,7 +221,7 @@ def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
     travel_rows = [[m] + [f"{man[m][v]:.1f}" for v in variants] for m in man]
     asym = results.get("asymmetry", {})
     asym_rows = [
-        [v, f"{a['left_mm']:.1f}", f"{a['right_mm']:.1f}", f"{a['left_minus_right_mm']:+.1f}"]
+        [v, f"{a['left_mm']:.1f}", f"{a['right_mm']:.1f}", _signed(a["left_minus_right_mm"])]
         for v, a in asym.items()
     ]
     stage_rows = [[k, f"{s:.1f}"] for k, s in results.get("stages", {}).items()]

@@ -421,7 +421,12 @@ def test_evaluate_travelled_distances(evaluated):
     # the pre-op tongue is mirror-symmetric: left and right mirror each other to the inverse's
     # tolerance (3e-5 mm here; 0.2 mm was allowed while the surface was not symmetric)
     np.testing.assert_allclose(results["asymmetry"]["preop"]["left_minus_right_mm"], 0.0, atol=0.01)
-    assert "along the maneuver's direction" in results["measures"]["maneuvers"]
+    assert "along the maneuver's direction" in results["measures"]["travelled_distance_mm"]
+    assert set(results["measures"]) == set(next(iter(results["travel"]["up"].values()))) - {
+        "rest_tip_mm",
+        "tip_mm",
+        "iterations",
+    }
     for name, row in results["travel"].items():
         for variant, t in row.items():
             assert t["travelled_distance_mm"] == man[name][variant]

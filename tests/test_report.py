@@ -116,3 +116,24 @@ def test_plan_parameters_are_a_table_of_each_steps_inputs():
     assert "<td>suture</td><td>x</td><td>null</td>" in plan
     assert "[[88.42, 18.59, 103.7]" in plan and "…" in plan  # rounded, cut
     assert "True" not in plan and "None" not in plan and "{&#x27;" not in plan
+
+
+def test_shapes_are_seen_from_the_resected_side():
+    """The patient case's wound is on the right (y > 0); seen from the left, as every
+    picture was, it was hidden behind the tongue."""
+    import io as _io
+
+    from matplotlib import image
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    centres = ball.triangles_center
+    grey = centres[:, 1] > 10.0  # a patch on the right side only
+    view = {"ball": (np.asarray(ball.vertices), np.asarray(ball.faces), grey)}
+
+    def grey_pixels(side: str) -> int:
+        rgb = image.imread(_io.BytesIO(shapes_png(view, side=side)))[..., :3]
+        spread = rgb.max(axis=2) - rgb.min(axis=2)  # grey: no colour; the tongue is red
+        return int(np.sum((spread < 0.02) & (rgb.mean(axis=2) > 0.1) & (rgb.mean(axis=2) < 0.7)))
+
+    right, left = grey_pixels("right"), grey_pixels("left")
+    assert right > 2000 and right > 3 * left, (right, left)  # (the axes are grey too)

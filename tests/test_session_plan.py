@@ -344,6 +344,15 @@ def test_a_maneuvers_summary_saved_with_the_straight_line_measure_reads_as_now(t
     np.testing.assert_allclose(upgraded["travelled_distance_mm"]["right"]["postop"], 6.0)
     np.testing.assert_allclose(upgraded["straight_line_mm"]["right"]["postop"], np.sqrt(41.0))
     assert maneuvers_step.summary_as_now(now) is now  # a current summary is as it is
+    # saved before 17 December: the straight line alone, under the travelled distance's name
+    older = {k: v for k, v in old.items() if k != "reach_along_direction_mm"}
+    upgraded_older = maneuvers_step.summary_as_now(older)
+    assert upgraded_older == {
+        "warnings": [],
+        "straight_line_mm": result.straight_lines_mm(),
+        "inverse": now["inverse"],
+    }
+    assert _summaries_agree(now, upgraded_older)
 
     store = Store(tmp_path)
     m = SessionManager(store)

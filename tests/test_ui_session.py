@@ -9,6 +9,7 @@ for refused actions and failed jobs."""
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import threading
@@ -307,7 +308,12 @@ def test_maneuvers_progress_chart_and_table(tab):
     n_events = len(events)
     client.click(p.run_maneuvers)
     wait_for(lambda: p.progress.visible, "the progress bar", 30)
+    view.maneuver_inputs = {}  # (the run took its inputs; drawing them remembers them)
     wait_for(lambda: "maneuvers" in view.drawn, "the maneuvers' results")
+    # "Run maneuvers" after an undo runs the drawn maneuvers again, not the paper's defaults
+    # (a loaded plan's own maneuvers were replaced by them, unasked)
+    assert view.maneuver_inputs["maneuvers"] == MANEUVERS["maneuvers"]
+    assert view.maneuver_inputs["fibrosis_variants"] == MANEUVERS["fibrosis_variants"]
     idle(view)
     assert not p.progress.visible
     jobs = [
@@ -320,7 +326,9 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert jobs[-1]["status"] == "done"
 
     distances = view.session.state()["steps"][-1]["summary"]["travelled_distance_mm"]
-    assert list(distances) == ["left"] and list(distances["left"]) == ["preop", "postop", "7mm_x6"]
+    # the variants given, then the post-op model's own fibrosis (14 mm x 24 here)
+    shown_variants = ["preop", "postop", "7mm_x6", "14mm_x24"]
+    assert list(distances) == ["left"] and list(distances["left"]) == shown_variants
     assert p.chart.visible
     image = np.asarray(p.chart.image)
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 400
@@ -328,7 +336,7 @@ def test_maneuvers_progress_chart_and_table(tab):
     tables = [table_rows(t) for t in p.table.content.split("<table")[1:]]
     assert len(tables) == 2  # the travelled distance, then the deviation off the direction
     assert all(t[0] == ["variant", "left"] for t in tables)
-    assert [r[0] for r in tables[0][1:]] == ["preop", "postop", "7mm_x6"]
+    assert [r[0] for r in tables[0][1:]] == shown_variants
     shown, off = ([float(r[1]) for r in t[1:]] for t in tables)
     np.testing.assert_allclose(shown, list(distances["left"].values()), atol=0.051)
     displacement = view.session.state()["steps"][-1]["summary"]["straight_line_mm"]["left"]
@@ -356,7 +364,11 @@ def test_run_maneuvers_adds_the_planned_fibrosis_to_the_papers_variants(tab, mon
         assert view.planned_maneuver_inputs() == {}
     monkeypatch.setattr(view, "maneuver_inputs", MANEUVERS)
     postop.update(fibrosis_extent_mm=20.0, fibrosis_factor=24.0)
-    assert view.planned_maneuver_inputs() == MANEUVERS  # variants given: as given
+    given = MANEUVERS["fibrosis_variants"]  # variants given: as given, the planned one after
+    planned = {"extent_mm": 20.0, "factor": 24.0}
+    assert view.planned_maneuver_inputs() == {**MANEUVERS, "fibrosis_variants": [*given, planned]}
+    postop.update(fibrosis_extent_mm=7.0, fibrosis_factor=6.0)  # one of them: as given
+    assert view.planned_maneuver_inputs() == MANEUVERS
 
 
 def test_save_and_downloads(tab):
@@ -375,10 +387,17 @@ def test_save_and_downloads(tab):
     assert {"suture_surface_mm.stl", "postop_surface_mm.stl", "postop_fe_mesh_mm.vtu"} <= names
     assert len(meshes.read("postop_fibrosis_mm.stl")) > 84  # the grey elements' surface
     report = zipfile.ZipFile(io.BytesIO(files["glossplan-results.zip"]))
-    assert {"session.json", "session.csv", "results.json", "report.html"} <= set(report.namelist())
+    names = {"session.json", "session.csv", "results.json", "results.csv", "report.html"}
+    assert names <= set(report.namelist())
+    # results.csv as glossplan evaluate writes it: a row per maneuver and variant
+    rows = list(csv.DictReader(io.StringIO(report.read("results.csv").decode())))
+    got = {(r["maneuver"], r["variant"]): float(r["travelled_distance_mm"]) for r in rows}
     results = json.loads(report.read("results.json"))
     summary = view.session.state()["steps"][-1]["summary"]
     assert results["maneuvers"] == summary["travelled_distance_mm"]
+    for m, row in results["maneuvers"].items():
+        for v, d in row.items():
+            np.testing.assert_allclose(got[m, v], d, atol=1e-4)
     assert not notes, notes
 
 

@@ -124,19 +124,24 @@ def summarize(result) -> dict:
 
 def summary_as_now(summary: dict) -> dict:
     """A summary saved before the travelled distance was measured along the maneuver's
-    direction (20 December 2026): its ``travelled_distance_mm`` was the straight-line
-    distance and ``reach_along_direction_mm`` the travel along the direction, so both are
-    renamed (and the left-right asymmetry taken from the travel along the direction). A
-    summary older than the reach, or a current one, is returned as it is."""
+    direction (20 December 2026), in today's keys: its ``travelled_distance_mm`` was the
+    straight-line distance, so it becomes ``straight_line_mm``. From 17 December it also
+    held the travel along the direction as ``reach_along_direction_mm``, which becomes the
+    travelled distance (and the left-right asymmetry is taken from it); before that there
+    is none, so the summary has no travelled distance (and no asymmetry) until the step is
+    recomputed. A current summary is returned as it is."""
     from sim.maneuvers import asymmetry
 
-    if "reach_along_direction_mm" not in summary or "travelled_distance_mm" not in summary:
+    if "straight_line_mm" in summary or "travelled_distance_mm" not in summary:
         return summary
-    out = {k: v for k, v in summary.items() if k != "reach_along_direction_mm"}
-    out["travelled_distance_mm"] = summary["reach_along_direction_mm"]
+    out = {k: v for k, v in summary.items() if k not in ("reach_along_direction_mm", "asymmetry")}
+    del out["travelled_distance_mm"]
+    along = summary.get("reach_along_direction_mm")
+    if along is not None:
+        out["travelled_distance_mm"] = along
     out["straight_line_mm"] = summary["travelled_distance_mm"]
-    if "asymmetry" in summary:
-        out["asymmetry"] = asymmetry(out["travelled_distance_mm"])
+    if along is not None and "asymmetry" in summary:
+        out["asymmetry"] = asymmetry(along)
     return out
 
 

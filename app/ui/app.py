@@ -149,9 +149,11 @@ class TabView:
         """The last confirmation dialog (an undo, a load over a plan): (modal, confirm, keep)
         handles."""
         self.maneuver_inputs: dict = {}
-        """Inputs of the ``maneuvers`` step that "Run maneuvers" records ({}: the paper's six
-        maneuvers on the post-op model and six fibrosis variants, and the planned post-op
-        model's fibrosis where it is none of them: :meth:`planned_maneuver_inputs`)."""
+        """Inputs of the ``maneuvers`` step that "Run maneuvers" records: those of the last
+        maneuvers drawn in this tab (a loaded plan's own maneuvers and variants, kept over an
+        undo), else {} (the paper's six maneuvers and six fibrosis variants); the planned
+        post-op model's fibrosis is added where it is none of them
+        (:meth:`planned_maneuver_inputs`)."""
         self.outcomes: dict[str, str] = {}
         """What each drawn surgical stage (:data:`POSTOP_STAGES`) says of its result; the
         panel lists them in order, so the suture's checks stay in view beside the post-op
@@ -851,6 +853,7 @@ class TabView:
     def draw_maneuvers(self, result, inputs: dict) -> None:
         from app.report import travel_chart_png
 
+        self.maneuver_inputs = self._without_planned_fibrosis(inputs)  # for a run after undo
         p = self.panel
         distances = result.distances_mm()
         p.chart.image = png_pixels(travel_chart_png(distances, figsize=(5, 4.6), legend_columns=3))
@@ -860,9 +863,13 @@ class TabView:
             [
                 '<p style="font-size:0.8em"><i>postop</i>: the post-op model without fibrosis; '
                 "<i>7mm_x6</i>: with fibrosis 7 mm around the wound, 6 times as stiff (the "
-                "paper's six variants, and the planned one where it is another).</p>",
+                "variants run, the post-op model's own fibrosis among them).</p>",
                 travel_table(distances),
                 travel_table(result.deviations_mm(), "Deviation off the maneuver's direction, mm"),
+                '<p style="font-size:0.8em">The travelled distance is how far the tip moves in '
+                "the maneuver's direction from its own rest position, as the paper measured it; "
+                "a tip that moves crooked also deviates off that direction (second table). "
+                "The report and results.csv give the straight-line displacement too.</p>",
                 *(
                     f'<p style="font-size:0.8em"><b>Check:</b> {html.escape(w)}.</p>'
                     for w in warnings
@@ -1130,15 +1137,31 @@ class TabView:
         left the planned fibrosis out of the outcome)."""
         inputs = dict(self.maneuver_inputs)
         postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
-        if postop is None or "fibrosis_variants" in inputs:
+        if postop is None:
             return inputs
         planned = {
             "extent_mm": float(postop["fibrosis_extent_mm"]),
             "factor": float(postop["fibrosis_factor"]),
         }
-        if planned["extent_mm"] > 0 and planned["factor"] > 1 and planned not in PAPER_VARIANTS:
-            inputs["fibrosis_variants"] = [*map(dict, PAPER_VARIANTS), planned]
+        variants = [dict(v) for v in inputs.get("fibrosis_variants", PAPER_VARIANTS)]
+        same = [v for v in variants if _variant_name(v) == _variant_name(planned)]
+        if planned["extent_mm"] > 0 and planned["factor"] > 1 and not same:
+            inputs["fibrosis_variants"] = [*variants, planned]
         return inputs
+
+    def _without_planned_fibrosis(self, inputs: dict) -> dict:
+        """Maneuvers inputs without the variant :meth:`planned_maneuver_inputs` appended for
+        the recorded post-op model's fibrosis (the last one, where it is that fibrosis), so
+        that a run after the post-op model is rebuilt adds the new one instead of keeping
+        both (and a run on the same post-op model adds it back: the same inputs)."""
+        postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
+        variants = list(inputs.get("fibrosis_variants", []))
+        if postop is None or not variants:
+            return dict(inputs)
+        planned = {"extent_mm": postop["fibrosis_extent_mm"], "factor": postop["fibrosis_factor"]}
+        if _variant_name(variants[-1]) != _variant_name(planned):
+            return dict(inputs)
+        return {**inputs, "fibrosis_variants": variants[:-1]}
 
     def _build_postop(self) -> None:
         p = self.panel
@@ -1267,9 +1290,11 @@ class TabView:
             z.writestr("session.csv", self.session.results_csv())
             if "maneuvers" in self.done():
                 from app.evaluate import session_report
+                from app.report import results_csv
 
                 results, report = session_report(self.session)
                 z.writestr("results.json", json.dumps(results, indent=2))
+                z.writestr("results.csv", results_csv(results))  # as glossplan evaluate's
                 z.writestr("report.html", report)
         client.send_file_download("glossplan-results.zip", buf.getvalue(), save_immediately=True)
 
@@ -1292,6 +1317,14 @@ DRAWERS: dict[str, StepDrawer] = {
     "postop": StepDrawer(TabView.draw_postop, TabView.clear_postop),
     "maneuvers": StepDrawer(TabView.draw_maneuvers, TabView.clear_maneuvers),
 }
+
+
+def _variant_name(variant: dict) -> str:
+    """The name a fibrosis variant of the maneuvers step's inputs runs under (``7mm_x6``):
+    two variants of one name are one (the step refuses both)."""
+    from sim.maneuvers import FibrosisVariant
+
+    return FibrosisVariant(float(variant["extent_mm"]) * MM, float(variant["factor"])).name
 
 
 def suture_status(frame: dict) -> str:
