@@ -538,6 +538,21 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
         "was kept."
     )
     assert "loading the plan" in view.panel.progress_label.content
+    # while a plan loads, the panel says that what it shows is still the plan before, and the
+    # loaded plan's suture frames are not paired with the old plan's resection line
+    loading = {**failed, "status": "running", "progress": 0.5, "error": None}
+    loading.update(message="suture: pulling, step 1", error_code=None)
+    view.act("show the job", lambda: view._show_job(loading))
+    idle(view)
+    assert view._loading
+    assert view.panel.progress_label.content.endswith(
+        "(until it is done, the plan shown is the one before)"
+    )
+    view.act("show the job", lambda: view._show_job({**loading, "status": "cancelled"}))
+    idle(view)
+    assert not view._loading
+    wait_for(lambda: notes, "the cancel", 30)
+    assert notes.pop()[1] == "The plan shown before was kept."
     # a running step's own name is said once ("suture · suture: pulling, step 2")
     running = {**failed, "job_id": "suture00000000ab", "kind": "step", "step": "suture"}
     running.update(status="running", error=None)

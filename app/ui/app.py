@@ -163,6 +163,8 @@ class TabView:
         self._frame_faces: np.ndarray | None = None
         self._streaming: str | None = None
         """The id of the running job whose suture frames are drawn (None: none runs)."""
+        self._loading = False
+        """That job loads a plan (its frames are the new plan's, the rest shown the old)."""
         self._force_mm_per_n: float | None = None
         """Arrow length (mm) per newton of the suture being streamed."""
         self._state: dict | None = None
@@ -279,13 +281,18 @@ class TabView:
         streamed = job["step"] == "suture" or job["kind"] == "replay"  # suture frames
         if streamed:  # frames of no running job are not drawn (see _draw_frame)
             self._streaming = job["job_id"] if status in ("queued", "running") else None
+            self._loading = job["kind"] == "replay" and self._streaming is not None
         if status in ("queued", "running"):
             p.progress.visible = True
             p.progress.value = 100.0 * float(job["progress"])
             said = job["message"] or status
             if job["kind"] == "step" and said.startswith(f"{job['step']}: "):  # said once
                 said = said[len(job["step"]) + 2 :]
-            p.progress_label.content = f"**{label}** · {said}"
+            p.progress_label.content = f"**{label}** · {said}" + (
+                " (until it is done, the plan shown is the one before)"
+                if job["kind"] == "replay"
+                else ""
+            )
         else:
             p.progress.visible = False
             p.progress_label.content = f"**{label}** · {status}"
@@ -298,6 +305,8 @@ class TabView:
                 spec = self.specs.get(job["step"] or "")
                 title = spec.title if spec is not None else label.capitalize()
                 self.notify(f"{title} failed", readable_error(job))
+            elif status == "cancelled" and job["kind"] == "replay":
+                self.notify(f"{label} cancelled", "The plan shown before was kept.", error=False)
             elif status == "cancelled":
                 self.notify(f"{label} cancelled", job["message"], error=False)
             if streamed:
@@ -775,7 +784,8 @@ class TabView:
                     thickness=3.0,
                     thickness_units="screen",
                 )
-        resected = self.outcomes.get("resection")
+        # (a plan being loaded streams its own suture: the resection shown is the old plan's)
+        resected = None if self._loading else self.outcomes.get("resection")
         self.panel.outcome_info.content = "\n\n".join(
             t for t in (resected, suture_status(frame)) if t
         )
