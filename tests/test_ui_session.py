@@ -152,6 +152,30 @@ def test_loaded_plan_shows_its_element_size(tab):
     assert view.session.value("preop").voxel.element_volume == pytest.approx(141e-9)
 
 
+def test_redrawing_steps_whose_values_must_be_recomputed_says_so(tab, monkeypatch):
+    """A plan reopened after a restart recomputes its steps before they show (minutes at
+    16 mm^3); the panel said "Pre-operative model · done" over an empty scene meanwhile."""
+    view = tab[0]
+    idle(view)
+    seen = []
+    session = view.session
+    real = session.values
+    monkeypatch.setattr(type(session), "cached_step_count", property(lambda s: 0))
+    monkeypatch.setattr(
+        session,
+        "values",
+        lambda *a, **k: (seen.append(view.panel.progress_label.content), real(*a, **k))[1],
+    )
+    last = list(view.drawn)[-1]
+    view.act("redraw", lambda: (view.drawn.pop(last), view.sync_plan()))
+    idle(view)
+    assert last in view.drawn
+    assert seen and seen[0].startswith("**restoring the plan** · recomputing")
+    n = len(session.state()["steps"])
+    assert f"recomputing {n} step(s)" in seen[0]
+    assert not view.panel.progress_label.content.startswith("**restoring")  # done: the plan
+
+
 def test_suture_streams_forces_towards_targets(tab):
     """While the suture runs, each frame's point forces are arrows from where they act along
     the force, pointing at their targets (drawn as dots); the force law makes an arrow's

@@ -335,6 +335,12 @@ class TabView:
             DRAWERS[name].clear(self, inputs)
         new = [n for n in done if n not in self.drawn and n in DRAWERS]
         if new:
+            missing = len(done) - self.session.cached_step_count
+            if missing > 0:  # (a plan saved before a restart: minutes at 16 mm³, say so)
+                self.panel.progress_label.content = (
+                    f"**restoring the plan** · recomputing {missing} step(s) from their saved "
+                    "inputs; this takes as long as computing them did"
+                )
             values = self.session.values()
             for name in new:
                 DRAWERS[name].draw(self, values[name], done[name])
