@@ -1147,10 +1147,10 @@ class TabView:
 
     def planned_maneuver_inputs(self) -> dict:
         """The maneuvers step's inputs for "Run maneuvers": :attr:`maneuver_inputs`, with the
-        fibrosis of the recorded post-op model (the one the surgeon built) added after the
-        paper's six variants when it is none of them and has scar tissue (the report's
-        ``postop`` column is the post-op model without fibrosis; the paper's variants alone
-        left the planned fibrosis out of the outcome)."""
+        fibrosis of the recorded post-op model (the one the surgeon built) added after their
+        variants (the paper's six where they give none) when it is none of them and has scar
+        tissue (the report's ``postop`` column is the post-op model without fibrosis; the
+        paper's variants alone left the planned fibrosis out of the outcome)."""
         inputs = dict(self.maneuver_inputs)
         postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
         if postop is None:
