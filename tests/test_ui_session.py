@@ -498,6 +498,15 @@ def test_loading_over_a_plan_asks_and_redraws_every_step_after_the_first_changed
         wait_for(lambda: notes, "the refusal", 30)
         title, body = notes.pop()
         assert title == "Cannot load the plan" and words in body and "char 0" not in body
+    # a plan the planner would refuse is refused before the question, not after it
+    bad = json.loads(json.dumps(UP_TO_RESECTION))
+    bad["steps"][1]["inputs"]["points_mm"] = [[0.0, 0.0]]
+    asked = view.dialog
+    view.act("load the plan", lambda: view._ask_load("bad.json", json.dumps(bad).encode()))
+    wait_for(lambda: notes, "the refusal", 30)
+    title, body = notes.pop()
+    assert title == "Cannot load the plan" and "points_mm" in body, body
+    assert view.dialog is asked  # nothing asked
     steps = view.session.state()["steps"]
     assert [s["step"] for s in steps][-1] == "suture"
     other = json.loads(json.dumps(UP_TO_RESECTION))
@@ -543,6 +552,18 @@ def test_a_busy_session_and_a_failed_load_read_as_words(tab):
     wait_for(lambda: notes, "the refusal", 30)
     title, body = notes.pop()
     assert title == "Cannot suture yet" and "still working" in body and "URpN" not in body
+    # Load plan while a step runs: refused at once, not after its question was answered
+    asked, state = view.dialog, view.state
+    view.state = lambda: {**state(), "busy": True}
+    try:
+        plan = json.dumps(UP_TO_RESECTION).encode()
+        view.act("load the plan", lambda: view._ask_load("plan.json", plan))
+        wait_for(lambda: notes, "the refusal", 30)
+    finally:
+        del view.state  # the method again
+    title, body = notes.pop()
+    assert title == "Cannot load the plan yet" and "still working" in body
+    assert view.dialog is asked
     failed = {
         "job_id": "replay00000000ab",
         "kind": "replay",

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.session import Session, SessionError, SessionManager
+from app.session import Session, SessionError, SessionManager, validate_case
 from app.steps.maneuvers import PAPER_VARIANTS
 from app.steps.maneuvers import warnings_of as maneuver_warnings
 from app.steps.suture import warnings_of as suture_warnings
@@ -1276,6 +1276,11 @@ class TabView:
         """Load the plan file; over a plan with steps beyond the pre-op model, only once the
         surgeon confirms it (it replaced a finished plan, maneuvers and all, unasked)."""
         case = read_plan_file(name, content)
+        # refused before the question, not after it was answered: a bad plan, a busy session
+        validate_case(case, self.manager.steps, self.manager.case_schema)
+        if self.state()["busy"]:
+            self.notify("Cannot load the plan yet", self._busy_message(), error=False)
+            return
         if not [n for n in self.done() if n != "preop"]:
             self.session.replay(case)
             return
