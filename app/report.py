@@ -53,6 +53,23 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
+def variant_colour(variant: str):
+    """The chart colour of a model variant, the same in every chart: pre-op dark grey, post-op
+    without fibrosis blue, the paper's fibrosis variants orange (7 mm) and purple (14 mm),
+    darker the stiffer; None for any other variant."""
+    from matplotlib import colormaps
+
+    if variant == "preop":
+        return "0.25"
+    if variant == "postop":
+        return "tab:blue"
+    for extent, ramp in (("7", "Oranges"), ("14", "Purples")):
+        for i, factor in enumerate(("6", "12", "24")):
+            if variant == f"{extent}mm_x{factor}":
+                return colormaps[ramp](0.45 + 0.25 * i)
+    return None
+
+
 def travel_chart_png(
     maneuvers: Mapping[str, Mapping[str, float]],
     figsize: tuple[float, float] = (9, 4.2),
@@ -69,10 +86,13 @@ def travel_chart_png(
     fig = _figure(figsize=figsize)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(len(variants), 1)
-    cmap = colormaps["viridis"]
+    others = [v for v in variants if variant_colour(v) is None]
+    greens = colormaps["Greens"]
     for k, variant in enumerate(variants):
         values = [maneuvers[m].get(variant, np.nan) for m in names]
-        colour = "0.25" if variant == "preop" else cmap(k / max(len(variants) - 1, 1))
+        colour = variant_colour(variant)
+        if colour is None:  # another variant (the planned fibrosis): greens, in order
+            colour = greens(0.45 + 0.45 * others.index(variant) / max(len(others) - 1, 1))
         ax.bar(
             np.arange(len(names)) + (k - (len(variants) - 1) / 2) * width,
             values,

@@ -137,3 +137,20 @@ def test_shapes_are_seen_from_the_resected_side():
 
     right, left = grey_pixels("right"), grey_pixels("left")
     assert right > 2000 and right > 3 * left, (right, left)  # (the axes are grey too)
+
+
+def test_a_variant_keeps_its_colour_whatever_the_other_variants():
+    """Colours went by position: the planned 10mm_x12 took the yellow that meant 14mm_x24
+    in a chart of the paper's variants alone."""
+    from app.report import variant_colour
+
+    paper = ["preop", "postop"] + [f"{e}mm_x{f}" for e in (7, 14) for f in (6, 12, 24)]
+    colours = [variant_colour(v) for v in paper]
+    assert None not in colours and len({str(c) for c in colours}) == len(paper)
+    assert variant_colour("10mm_x12") is None  # drawn from another palette, in order
+    # darker the stiffer, within one extent
+    light = [np.mean(variant_colour(f"14mm_x{f}")[:3]) for f in (6, 12, 24)]
+    assert light[0] > light[1] > light[2]
+    for variants in (paper, paper[:3] + ["10mm_x12"] + paper[3:]):
+        png = travel_chart_png({"up": {v: 5.0 for v in variants}})
+        assert png.startswith(b"\x89PNG")
