@@ -46,6 +46,14 @@ def _quiet(fraction: float, message: str = "", frame: Any = None) -> None:
     return None
 
 
+def variant_of(variant: Mapping):
+    """The :class:`sim.maneuvers.FibrosisVariant` of one fibrosis variant of the
+    ``maneuvers`` step's inputs (``extent_mm``, ``factor``)."""
+    from sim.maneuvers import FibrosisVariant
+
+    return FibrosisVariant(float(variant["extent_mm"]) * MM, float(variant["factor"]))
+
+
 def maneuvers_of(inputs: Mapping) -> tuple[list, list]:
     """The :class:`sim.maneuvers.Maneuver` list and the :class:`FibrosisVariant` list
     (``postop`` without fibrosis first) of the ``maneuvers`` step's inputs (mm)."""
@@ -55,10 +63,7 @@ def maneuvers_of(inputs: Mapping) -> tuple[list, list]:
         Maneuver(m["name"], tuple(np.asarray(m["tip_displacement_mm"], float) * MM))
         for m in inputs["maneuvers"]
     ]
-    variants = [FibrosisVariant(0.0, 1.0)] + [
-        FibrosisVariant(v["extent_mm"] * MM, float(v["factor"]))
-        for v in inputs["fibrosis_variants"]
-    ]
+    variants = [FibrosisVariant(0.0, 1.0)] + [variant_of(v) for v in inputs["fibrosis_variants"]]
     return maneuvers, variants
 
 
@@ -218,7 +223,7 @@ def results_of(
     from app import __version__
     from app.steps.postop import postop_surface
     from app.steps.suture import sutured_surface
-    from sim.maneuvers import FibrosisVariant, with_fibrosis
+    from sim.maneuvers import with_fibrosis
 
     preop, resection = values["preop"], values["resection"]
     sutured, postop, man = values["suture"], values["postop"], values["maneuvers"]
@@ -227,7 +232,7 @@ def results_of(
     sutured_mesh = sutured_surface(sutured)
     fibrosis = {}
     for v in inputs["maneuvers"]["fibrosis_variants"]:
-        variant = FibrosisVariant(v["extent_mm"] * MM, float(v["factor"]))
+        variant = variant_of(v)
         model = with_fibrosis(postop, variant)
         fibrosis[variant.name] = {
             "extent_mm": float(v["extent_mm"]),

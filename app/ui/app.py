@@ -1152,29 +1152,35 @@ class TabView:
         tissue (the report's ``postop`` column is the post-op model without fibrosis; the
         paper's variants alone left the planned fibrosis out of the outcome)."""
         inputs = dict(self.maneuver_inputs)
-        postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
-        if postop is None:
+        planned = self._planned_fibrosis()
+        if planned is None:
             return inputs
-        planned = {
-            "extent_mm": float(postop["fibrosis_extent_mm"]),
-            "factor": float(postop["fibrosis_factor"]),
-        }
         variants = [dict(v) for v in inputs.get("fibrosis_variants", PAPER_VARIANTS)]
         same = [v for v in variants if _variant_name(v) == _variant_name(planned)]
         if planned["extent_mm"] > 0 and planned["factor"] > 1 and not same:
             inputs["fibrosis_variants"] = [*variants, planned]
         return inputs
 
+    def _planned_fibrosis(self) -> dict | None:
+        """The recorded post-op model's fibrosis as a maneuvers variant (``extent_mm``,
+        ``factor``), or None before the post-op model."""
+        postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
+        if postop is None:
+            return None
+        return {
+            "extent_mm": float(postop["fibrosis_extent_mm"]),
+            "factor": float(postop["fibrosis_factor"]),
+        }
+
     def _without_planned_fibrosis(self, inputs: dict) -> dict:
         """Maneuvers inputs without the variant :meth:`planned_maneuver_inputs` appended for
         the recorded post-op model's fibrosis (the last one, where it is that fibrosis), so
         that a run after the post-op model is rebuilt adds the new one instead of keeping
         both (and a run on the same post-op model adds it back: the same inputs)."""
-        postop = {s["step"]: s["inputs"] for s in self.state()["steps"]}.get("postop")
+        planned = self._planned_fibrosis()
         variants = list(inputs.get("fibrosis_variants", []))
-        if postop is None or not variants:
+        if planned is None or not variants:
             return dict(inputs)
-        planned = {"extent_mm": postop["fibrosis_extent_mm"], "factor": postop["fibrosis_factor"]}
         if _variant_name(variants[-1]) != _variant_name(planned):
             return dict(inputs)
         return {**inputs, "fibrosis_variants": variants[:-1]}
@@ -1343,9 +1349,9 @@ DRAWERS: dict[str, StepDrawer] = {
 def _variant_name(variant: dict) -> str:
     """The name a fibrosis variant of the maneuvers step's inputs runs under (``7mm_x6``):
     two variants of one name are one (the step refuses both)."""
-    from sim.maneuvers import FibrosisVariant
+    from app.evaluate import variant_of
 
-    return FibrosisVariant(float(variant["extent_mm"]) * MM, float(variant["factor"])).name
+    return variant_of(variant).name
 
 
 def suture_status(frame: dict) -> str:
