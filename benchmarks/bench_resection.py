@@ -24,6 +24,7 @@ def main() -> None:
     parser.add_argument("--no-field", action="store_true", help="resect without a muscle field")
     args = parser.parse_args()
     from sim.resection import (
+        EmptySelectionError,
         ResectionParams,
         delineate,
         lateral_border_chain,
@@ -38,12 +39,18 @@ def main() -> None:
     index, index_ms = _timed(surface_index, surface)
     chain = lateral_border_chain(surface, side="right", length=0.02, points=12)
 
-    # a click adds a point: re-delineate the growing chain (3..12 points)
-    clicks = []
+    # a click adds a point: re-delineate the growing chain (3..12 points). The first
+    # points lie nearly on a line along the border, and a chain that encloses no face is
+    # refused (EmptySelectionError, as the UI shows it): that click is timed all the same.
+    clicks, refused = [], 0
     for _ in range(args.repeats):
         for n in range(3, len(chain) + 1):
-            selection, ms = _timed(delineate, surface, chain[:n], index)
-            clicks.append(ms)
+            t = time.perf_counter()
+            try:
+                delineate(surface, chain[:n], index)
+            except EmptySelectionError:
+                refused += 1
+            clicks.append(1e3 * (time.perf_counter() - t))
     unindexed = [_timed(delineate, surface, chain)[1] for _ in range(args.repeats)]
     selection = delineate(surface, chain, index)
 
@@ -73,6 +80,7 @@ def main() -> None:
             "median_ms": statistics.median(clicks),
             "goal_ms": 50.0,
             "ms": clicks,
+            "refused_clicks": refused,
             "without_index_median_ms": statistics.median(unindexed),
             "selected_faces": int(len(selection.faces)),
             "border_vertices": int(len(selection.border)),
