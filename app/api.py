@@ -9,7 +9,9 @@ Errors are JSON ``{"error": {"code": ..., "message": ...}}`` with a 4xx status f
 client can fix: 400 ``bad_json``/``bad_request``/``bad_host``, 401 ``unauthorized``, 403
 ``cross_origin``, 404 ``not_found``/``unknown_route``/``unknown_step``, 405
 ``method_not_allowed`` (also HEAD, OPTIONS and TRACE, which no route serves), 409 ``busy``/
-``step_out_of_order``/``nothing_to_undo``/``job_finished``/``cancelled``/``plan_changed``, 411
+``step_out_of_order``/``nothing_to_undo``/``job_finished``/``cancelled``/``plan_changed``/
+``plan_from_other_version`` (a stored plan that another version of glossplan saved: its
+state, plan and results read as saved, nothing computes or changes it), 411
 ``length_required``, 413 ``body_too_large``, 415 ``unsupported_media_type``, 421 ``bad_host``,
 422 ``invalid_input``. The route and the step are checked before the body, the plan's order
 before the inputs. A refused request changes nothing; a step whose computation finds its

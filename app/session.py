@@ -35,7 +35,8 @@ Python API (all methods are thread-safe)::
 
 Errors are :class:`SessionError` subclasses with a stable ``code`` and the HTTP ``status`` the
 API answers with: :class:`NotFound` (404), :class:`Conflict` (409: ``busy``,
-``step_out_of_order``, ``nothing_to_undo``, ``job_finished``, ``would_deadlock``),
+``step_out_of_order``, ``nothing_to_undo``, ``job_finished``, ``would_deadlock``,
+``plan_from_other_version``),
 :class:`InvalidInput` (422), :class:`JobFailed` (500, a bug). Their ``message`` is meant for
 people (a UI can show it as is).
 
@@ -54,6 +55,12 @@ plan is busy (:class:`Conflict` ``busy`` for run_step, undo and replay); bad inp
 :class:`app.worker.SessionWorker` thread. Step values (meshes) are not stored: they are cached
 in memory and recomputed from the recorded inputs when missing (after a restart), which the
 steps guarantee is deterministic.
+
+A stored plan whose steps are not a prefix of this version's step order (saved by another
+version of glossplan into the same data directory) is kept as saved and read-only: its
+state, plan (case file) and results read as stored, and everything that would compute or
+change it raises :class:`Conflict` ``plan_from_other_version`` (``Session.plan_problem``
+says why).
 """
 
 from __future__ import annotations
@@ -364,6 +371,7 @@ class Session:
         self._last_used = self._clock()
         self._lock = threading.RLock()
         self._records: list[StepRecord] = [self._as_now(r) for r in self._store.steps(session_id)]
+        self.plan_problem: str | None = _plan_problem(self._records, self._steps)
         self._values: list[Any] = []
         self._revision = 0
         self._active: Job | None = None
@@ -459,6 +467,7 @@ class Session:
         if spec is None:
             raise NotFound(f"no plan step '{name}'; the steps are: {', '.join(self._spec_by_name)}")
         with self._lock:  # busy or out of order says more than a schema error (checked again)
+            self._check_readable()
             self._check_idle()
             self._check_order(name, len(self._records))
         try:
@@ -501,6 +510,7 @@ class Session:
         the plan's last step is another by now. :class:`Conflict` ``nothing_to_undo`` on an
         empty plan, ``busy`` while a job changes the plan."""
         with self._lock:
+            self._check_readable()
             self._check_idle()
             if not self._records:
                 raise Conflict("nothing to undo: the plan is empty", "nothing_to_undo")
@@ -522,6 +532,7 @@ class Session:
         """Replace the plan by the steps of ``case`` (a case-file dict), recomputing them in
         order; atomic: if any step fails, the plan stays as it was. Steps equal to the
         current plan's (same name and inputs) reuse their cached values."""
+        self._check_readable()  # (loading a case over it would replace what was saved)
         planned = validate_case(case, self._steps, self._case_schema)
         if wait:
             self._refuse_wait_on_worker()
@@ -585,6 +596,7 @@ class Session:
         order; missing ones are recomputed on the session worker."""
         self._last_used = self._clock()
         with self._lock:
+            self._check_readable()
             names = [r.name for r in self._records]
             if upto is not None and upto not in names:
                 raise NotFound(f"step '{upto}' is not done in this session")
@@ -615,6 +627,7 @@ class Session:
         """The downloadable meshes of the done steps: ``step, artifact, formats,
         description``."""
         with self._lock:
+            self._check_readable()
             names = [r.name for r in self._records]
         return [
             {
@@ -703,6 +716,10 @@ class Session:
         if summary is record.summary:
             return record
         return StepRecord(record.name, record.inputs, summary)
+
+    def _check_readable(self) -> None:
+        if self.plan_problem is not None:
+            raise Conflict(self.plan_problem, "plan_from_other_version")
 
     def _check_idle(self) -> None:
         job = self._busy_with()
@@ -860,6 +877,30 @@ class Session:
                 self._active = None
             if job.kind == "restore":
                 self._jobs.pop(job.id, None)
+
+
+def _plan_problem(records: Sequence[StepRecord], steps: Sequence[StepSpec]) -> str | None:
+    """Why this version cannot compute the stored plan ``records`` (not a prefix of the step
+    order ``steps``), or None when it can."""
+    names = [s.name for s in steps]
+    problem = None
+    if len(records) > len(names):
+        problem = f"it has {len(records)} steps, where this version's plan has {len(names)}"
+    for i, r in enumerate(records[: len(names)]):
+        if r.name != names[i]:
+            known = "" if r.name in names else ", a step this version does not know"
+            problem = (
+                f"its step {i + 1} is {r.name!r}{known}, where this version's step {i + 1} is "
+                f"{names[i]!r}"
+            )
+            break
+    if problem is None:
+        return None
+    return (
+        f"this plan was saved by another version of glossplan and cannot be opened by this "
+        f"one: {problem}. It is kept as it was saved: open it with the version that saved it "
+        "(its plan can still be downloaded as a case file)"
+    )
 
 
 def _record_dict(r: StepRecord) -> dict:

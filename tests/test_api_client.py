@@ -227,3 +227,43 @@ def test_responses_match_their_openapi_schemas(server):
     jsonschema.validate(
         r.json(), {**content["application/json"]["schema"], "components": doc["components"]}
     )
+
+
+def test_a_plan_saved_by_another_version_reads_as_saved_and_refuses_changes(tmp_path):
+    """The API's side of a plan that another version of glossplan saved into the same data
+    directory (see test_session_plan): GET state, plan and results answer 200 with the saved
+    steps; running, undoing, replacing and exporting answer 409 plan_from_other_version, and
+    the saved steps stay."""
+    from app.store import StepRecord
+
+    with api_server(tmp_path) as (url, _):
+        session_id, c = Client(url).new_session()
+    records = [StepRecord("preop", {"element_volume_mm3": 141.0}, {}), StepRecord("scan", {}, {})]
+    store = Store(tmp_path)
+    store.replace_plan(session_id, records, "other-version-job")
+    store.close()
+    with api_server(tmp_path) as (url, _):
+        c = Client(url, c.token)
+        base = f"/api/sessions/{session_id}"
+        for path in ("", "/plan", "/results.json"):
+            r = c.get(base + path)
+            assert r.status == 200, (path, r.body)
+            assert [s["step"] for s in r.json()["steps"]] == ["preop", "scan"], path
+        plan = c.get(base + "/plan").json()
+        for method, path, body in (
+            ("POST", "/steps/delineation", {"points_mm": [[0, 0, 0]] * 3}),
+            ("POST", "/undo", None),
+            ("PUT", "/plan", plan),
+            ("GET", "/exports", None),
+            ("GET", "/exports/preop/surface.stl", None),
+        ):
+            r = c.request(method, base + path, body)
+            assert r.status == 409, (path, r.status, r.body)
+            err = r.json()["error"]
+            assert err["code"] == "plan_from_other_version", (path, err)
+            assert "'scan', a step this version does not know" in err["message"], err
+    store = Store(tmp_path)
+    try:
+        assert store.steps(session_id) == records  # nothing saved was lost or changed
+    finally:
+        store.close()

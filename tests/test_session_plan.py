@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from app.session import Conflict, InvalidInput, NotFound, SessionManager
+from app.steps import registry
 from app.steps.spec import StepSpec
 from app.store import JobRecord, Store, StoreError
 
@@ -371,6 +372,64 @@ def test_a_maneuvers_summary_saved_with_the_straight_line_measure_reads_as_now(t
     finally:
         m.close()
         store.close()
+
+
+@pytest.mark.parametrize(
+    "names, words",
+    [
+        (["preop", "tongue_scan"], "its step 2 is 'tongue_scan', a step this version does not"),
+        (["preop", "resection"], "its step 2 is 'resection', where this version's step 2"),
+        ([*(s.name for s in registry()), "report"], "it has 8 steps, where this version's plan"),
+    ],
+)
+def test_a_plan_saved_by_another_version_is_kept_and_read_only(tmp_path, names, words):
+    """A data directory shared with another version of glossplan may hold a plan whose steps
+    this version does not have, or has in another order. It is read as saved (state, plan,
+    results), and nothing that would compute or replace it runs: each says why, with the
+    code plan_from_other_version, and the saved steps stay as they were."""
+    from app.store import StepRecord
+
+    store = Store(tmp_path)
+    m = SessionManager(store)
+    try:
+        session_id, token = m.create()
+        records = [StepRecord(n, {"k": i}, {"v": i}) for i, n in enumerate(names)]
+        store.replace_plan(session_id, records, "other-version-job")
+        m.close()
+        m = SessionManager(store)  # as this version, started later, reads it
+        s = m.get(session_id, token)
+        assert words in s.plan_problem and "another version of glossplan" in s.plan_problem
+        state = s.state()
+        assert [st["step"] for st in state["steps"]] == names and not state["busy"]
+        assert [st["step"] for st in s.plan()["steps"]] == names
+        assert [st["summary"] for st in s.results()["steps"]] == [
+            {"v": i} for i in range(len(names))
+        ]
+        refusals = [
+            lambda: s.run_step("delineation", {}),
+            lambda: s.undo(),
+            lambda: s.replay(CASE),
+            lambda: s.values(),
+            lambda: s.value("preop"),
+            lambda: s.exports(),
+            lambda: s.export("preop", "surface", "stl"),
+        ]
+        for refused in refusals:
+            with pytest.raises(Conflict) as err:
+                refused()
+            assert err.value.code == "plan_from_other_version" and words in str(err.value)
+        assert store.steps(session_id) == records  # nothing saved was lost or changed
+        assert s.jobs() == []  # and no job was started
+    finally:
+        m.close()
+        store.close()
+
+
+def test_a_plan_of_this_version_has_no_plan_problem(manager):
+    s = new_session(manager)
+    assert s.plan_problem is None
+    s.run_step("preop", STEPS[0]["inputs"])
+    assert s.plan_problem is None and s.exports()
 
 
 def test_waiting_inside_an_event_callback_is_refused_not_deadlocked(manager):

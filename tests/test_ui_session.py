@@ -26,9 +26,9 @@ from viser import _messages
 
 from app.evaluate import load_case, with_element_volume
 from app.session import SessionManager
-from app.store import Store
+from app.store import StepRecord, Store
 from app.ui import scene as draw
-from app.ui.app import FORCE_ARROW_MM, readable_error, start_ui, suture_status
+from app.ui.app import FORCE_ARROW_MM, plan_code, readable_error, start_ui, suture_status
 from app.ui.panel import suture_force_slider, volume_summary
 from sim.suture.stream import SutureParams
 
@@ -667,7 +667,15 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
         other.client.add_notification = lambda title, body, **kw: notes.append((title, body))
         wait_for(lambda: "preop" in other.drawn, "the new tab's own pre-op model")
         own = other.session_id
-        for bad, words in ((view.plan_code[:-3], "no saved plan"), ("nonsense", "a dot")):
+        foreign_id, foreign_token = view.manager.create()  # saved by another version
+        view.manager.store.replace_plan(
+            foreign_id, [StepRecord("preop", {}, {}), StepRecord("scan", {}, {})], "job"
+        )
+        for bad, words in (
+            (view.plan_code[:-3], "no saved plan"),
+            ("nonsense", "a dot"),
+            (plan_code(foreign_id, foreign_token), "saved by another version of glossplan"),
+        ):
             client.set(other.panel.resume_code, bad)
             wait_for(lambda bad=bad: other.panel.resume_code.value == bad, "the typed code")
             client.click(other.panel.resume)

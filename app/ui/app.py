@@ -1256,6 +1256,8 @@ class TabView:
             raise ValueError(
                 "no saved plan has this code: check that it was copied whole"
             ) from None
+        if session.plan_problem is not None:  # saved by another version: kept, not shown
+            raise ValueError(session.plan_problem)
         self._unsubscribe()
         for name in reversed(list(self.drawn)):
             DRAWERS[name].clear(self, self.drawn.pop(name))
