@@ -27,6 +27,11 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+class SimulationFailed(ArithmeticError):
+    """The simulation found no solution for good input (no equilibrium, a failed time
+    step): printed as one line, exit status 1."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="glossplan",

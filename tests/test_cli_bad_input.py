@@ -274,3 +274,49 @@ def test_inverse_refuses_a_target_outside_the_head(capsys):
     """A target 1e200 mm away printed "residual_mm": Infinity, which is not JSON."""
     refused(capsys, ["inverse", "--target-mm", "1e200,0,0", "--json"], "outside the head")
     refused(capsys, ["inverse", "--target-mm", "60,0,-700", "--json"], "within ±500 mm")
+
+
+def test_trajectory_keeps_an_existing_file_unless_told(capsys, tmp_path):
+    """--trajectory replaced a file of the user's without a word (a review, 22 December)."""
+    schedule = tmp_path / "mine.csv"
+    schedule.write_text("time,GGP\n0,0\n0.02,0.2\n")
+    keep = tmp_path / "keep.csv"
+    keep.write_text("the surgeon's earlier trajectory")
+    base = ["simulate", "--model", "reference", "--excitations", str(schedule)]
+    base += ["--dynamic", "0.02", "--trajectory", str(keep)]
+    refused(capsys, base, "--overwrite")
+    assert keep.read_text() == "the surgeon's earlier trajectory"
+    assert main([*base, "--overwrite", "--json"]) == 0
+    rows = keep.read_text().splitlines()
+    assert rows[0] == "time_s,tip_x_mm,tip_y_mm,tip_z_mm" and len(rows) == 4
+    assert [r.split(",")[0] for r in rows[1:]] == ["0.0", "0.01", "0.02"]  # no float noise
+    capsys.readouterr()
+    refused(capsys, ["simulate", "--gravity-only", "--overwrite"], "--trajectory")
+
+
+@pytest.mark.parametrize("seconds", ["0.005", "0.015", "1.2345"])
+def test_dynamic_time_is_a_whole_number_of_steps(capsys, seconds):
+    """0.005 s ran 0.01 s and said 0.005 (rounded up without a word)."""
+    from app.commands.simulate import DYNAMIC_STEP_S
+    from sim.fem.dynamics import DynamicsOptions
+
+    assert DYNAMIC_STEP_S == DynamicsOptions().dt
+    refused(capsys, ["simulate", "--gravity-only", "--dynamic", seconds], "whole number")
+
+
+def test_no_equilibrium_names_the_muscles_and_exits_1(capsys, monkeypatch):
+    """A muscle run without equilibrium said only "Newton's method did not converge", with the
+    exit status of a bad command line (2); it names the excitations and the model, suggests
+    lower ones, and exits 1 like any failed simulation."""
+    import sim.fem.static as static
+
+    def no_equilibrium(*args, **kwargs):
+        raise static.StaticSolveError("Newton's method did not converge", 0.84, ())
+
+    monkeypatch.setattr(static, "solve_static", no_equilibrium)
+    argv = ["simulate", "--model", "reference", "--muscle", "STY=0.5", "--muscle", "HG_L=0.1"]
+    err = refused(capsys, argv, "no equilibrium under STY 50%, HG_L 10% on the reference", 1)
+    assert "did not converge" in err and "try lower ones" in err
+    err = refused(capsys, ["simulate", "--model", "reference", "--gravity-only"], "gravity", 1)
+    assert "no equilibrium under gravity on the reference hex mesh" in err
+    assert "lower" not in err

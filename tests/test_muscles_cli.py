@@ -148,3 +148,17 @@ def test_a_schedule_in_milliseconds_is_refused(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "times reach 100000 s, beyond the longest run (60 s)" in err and "ms" in err
+
+
+def test_text_output_shows_the_bundles_as_the_model_takes_them(capsys):
+    """A group's value adds to its bundles' (capped at 1): GGP 50 % with GGP_L 70 % runs
+    GGP_L at 100 %; the text output said only what was given."""
+    argv = ["simulate", "--model", "reference", "--muscle", "GGP=0.5", "--muscle", "GGP_L=0.7"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "bundles excited:   GGP_L 100%, GGP_R 50%" in out
+    assert "1 load step)" in out or "load steps)" in out
+    assert main([*argv, "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["bundle_excitations"] == {"GGP_L": 1.0, "GGP_R": 0.5}
+    assert d["excitations"] == {"GGP": 0.5, "GGP_L": 0.7}

@@ -29,6 +29,9 @@ MAX_BULK_MODULUS = 1e10
 point or the volume constraint swamps every other force)."""
 MAX_DYNAMIC_S = 60.0
 """Longest ``--dynamic`` run, s of simulated time (a tongue movement takes about one)."""
+DYNAMIC_STEP_S = 0.01
+"""The dynamics' time step, s (:class:`sim.fem.dynamics.DynamicsOptions`): ``--dynamic`` is a
+whole number of them."""
 
 MM3 = 1e-9  # m^3 per mm^3
 DEFAULT_ELEMENT_VOLUME_MM3 = 16.0
@@ -36,7 +39,11 @@ DEFAULT_ELEMENT_VOLUME_MM3 = 16.0
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("simulate", help="simulate the built-in tongue under gravity")
+    p = sub.add_parser(
+        "simulate",
+        help="deform the built-in tongue: static equilibrium under gravity or muscle "
+        "excitations, or dynamics (also from an excitation file)",
+    )
     p.add_argument(
         "--gravity-only",
         action="store_true",
@@ -69,7 +76,7 @@ def add_parser(sub) -> None:
         default=None,
         metavar="SECONDS",
         help="simulate this many seconds of implicit-Euler dynamics from rest instead of "
-        "solving for static equilibrium",
+        f"solving for static equilibrium (whole {DYNAMIC_STEP_S * 1e3:g} ms time steps)",
     )
     p.add_argument(
         "--muscle",
@@ -77,7 +84,9 @@ def add_parser(sub) -> None:
         default=[],
         metavar="NAME=VAL",
         help="excite a muscle group (GGP: both sides) or bundle (GGP_L) with VAL in [0, 1]; "
-        "repeatable",
+        "repeatable. Groups: GGP GGM GGA STY GH MH HG VERT TRANS IL SL, each with _L and _R "
+        "bundles except SL (one midline bundle). A group's value adds to its bundles' own, "
+        "capped at 1 (as ArtiSynth adds exciters)",
     )
     p.add_argument(
         "--excitations",
@@ -91,6 +100,11 @@ def add_parser(sub) -> None:
         default=None,
         metavar="FILE",
         help="with --excitations: write the tip trajectory to FILE (.csv or .json, mm)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the --trajectory file if it exists (otherwise it is refused)",
     )
     p.add_argument("--no-gravity", action="store_true", help="switch gravity off (muscle runs)")
     p.add_argument("--device", default=None, help="Warp device (cpu, cuda); default cpu")
@@ -161,12 +175,27 @@ def check_arguments(args) -> None:
         raise ValueError(
             f"--dynamic must be a number of seconds in (0, {MAX_DYNAMIC_S:g}], got {args.dynamic}"
         )
+    if args.dynamic is not None:
+        steps = round(args.dynamic / DYNAMIC_STEP_S)
+        if abs(steps * DYNAMIC_STEP_S - args.dynamic) > 1e-9 * max(1.0, args.dynamic):
+            nearest = max(steps, 1) * DYNAMIC_STEP_S
+            raise ValueError(
+                f"--dynamic {args.dynamic:g} s is not a whole number of "
+                f"{DYNAMIC_STEP_S * 1e3:g} ms time steps; give, e.g., {nearest:g}"
+            )
+    if args.overwrite and args.trajectory is None:
+        raise ValueError("--overwrite applies to the --trajectory file: name one")
     if args.trajectory is not None:
         output_file(args.trajectory, "--trajectory")
         if Path(args.trajectory).resolve() == Path(args.excitations).resolve():
             raise ValueError(
                 f"--trajectory {args.trajectory!r} is the --excitations file: it would be "
                 "overwritten; name another file"
+            )
+        if Path(args.trajectory).exists() and not args.overwrite:
+            raise ValueError(
+                f"--trajectory {args.trajectory!r} already exists; name another file, or pass "
+                "--overwrite to replace it"
             )
     if args.excitations is not None:
         check_schedule_times(args.excitations)
@@ -225,9 +254,12 @@ def simulate_setup(setup: SimulationSetup, args) -> SimulationOutcome:
     """Static equilibrium, or ``args.dynamic`` seconds of dynamics from rest."""
     start = time.perf_counter()
     if args.dynamic is None:
-        from sim.fem.static import solve_static
+        from sim.fem.static import NewtonOptions, solve_static
 
-        res = solve_static(setup.model, setup.loads, device=args.device)
+        # muscles far from their equilibrium: the first tangent is indefinite, so start
+        # shifted, as sim.muscles.model.simulate_static does
+        options = NewtonOptions(shift_first=True) if setup.bundle_excitations else None
+        res = solve_static(setup.model, setup.loads, options=options, device=args.device)
         return SimulationOutcome(
             x=res.x,
             converged=res.converged,
@@ -271,7 +303,7 @@ def summarize(setup: SimulationSetup, outcome: SimulationOutcome, args) -> dict:
         "max_displacement_mm": float(np.linalg.norm(x - rest, axis=1).max() * 1e3),
         "volume_change_percent": (volume1 / volume0 - 1.0) * 100.0,
         "gravity": not args.no_gravity,
-        "excitations": dict(parse_muscles(args.muscle)),
+        "excitations": None if args.excitations else dict(parse_muscles(args.muscle)),
         "bundle_excitations": setup.bundle_excitations,
         "excitation_file": args.excitations,
         "trajectory_file": args.trajectory,
@@ -296,12 +328,33 @@ def format_text(summary: dict) -> str:
         f"  tip position:      ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm\n"
         f"  tip displacement:  ({d[0]:.3f}, {d[1]:.3f}, {d[2]:.3f}) mm "
         f"(|d| = {float(np.linalg.norm(d)):.3f} mm)\n"
+        f"{_bundles(summary)}"
         f"  max displacement:  {summary['max_displacement_mm']:.3f} mm\n"
         f"  volume change:     {summary['volume_change_percent']:+.3f} %\n"
         f"  converged:         {'yes' if summary['converged'] else 'NO'} "
-        f"({summary['newton_iterations']} Newton iterations, {summary['steps']} steps)\n"
+        f"({summary['newton_iterations']} Newton iterations, {_steps(summary)})\n"
         f"  solved in:         {summary['seconds']:.2f} s"
     )
+
+
+def failure_message(setup: SimulationSetup, args, exc: Exception) -> str:
+    """What failed, under which load, and what to try (the solver's own message names
+    neither the muscles nor the model)."""
+    if args.excitations is not None:
+        drive = f"the excitations of {args.excitations}"
+    elif setup.bundle_excitations:
+        drive = ", ".join(f"{k} {v:.0%}" for k, v in parse_muscles(args.muscle))
+    else:
+        drive = "gravity"
+    hint = (
+        "; the tongue may be unstable at these excitations: try lower ones (the element-size "
+        "study runs STY at 40 %, where it converges)"
+        if setup.bundle_excitations or args.excitations is not None
+        else ""
+    )
+    if args.dynamic is None:
+        return f"no equilibrium under {drive} on the {setup.label}: {exc}{hint}"
+    return f"the dynamics under {drive} on the {setup.label} failed: {exc}{hint}"
 
 
 def parse_muscles(items) -> list[tuple[str, float]]:
@@ -321,6 +374,21 @@ def parse_muscles(items) -> list[tuple[str, float]]:
     if len(set(names)) != len(names):
         raise ValueError(f"--muscle names a muscle twice: {names}")
     return out
+
+
+def _steps(summary: dict) -> str:
+    n = summary["steps"]
+    kind = "load" if summary["mode"] == "static" else "time"
+    return f"{n} {kind} step{'' if n == 1 else 's'}"
+
+
+def _bundles(summary: dict) -> str:
+    """The bundles' excitations as the model takes them (a group's value adds to its
+    bundles'), as a line of the text output; empty where no muscle is excited."""
+    bundles = summary.get("bundle_excitations") or {}
+    if not bundles:
+        return ""
+    return "  bundles excited:   " + ", ".join(f"{k} {v:.0%}" for k, v in bundles.items()) + "\n"
 
 
 def _drive(summary: dict) -> str:
@@ -383,7 +451,7 @@ def simulate_excitation_file(setup: SimulationSetup, args, start: float) -> Simu
         material=setup.model.material,
     ):
         x, iterations, steps = state.x, iterations + state.iterations, steps + 1
-        rows.append((state.t, *(state.tip * 1e3)))
+        rows.append((round(state.t, 9), *(state.tip * 1e3)))  # (no float noise of t + dt)
     if args.trajectory is not None:
         write_trajectory(args.trajectory, rows)
     return SimulationOutcome(
@@ -411,7 +479,7 @@ def write_trajectory(path: str, rows) -> None:
 
 
 def run(args) -> int:
-    from app.cli import CliError
+    from app.cli import SimulationFailed
     from sim.fem.dynamics import DynamicSolveError
     from sim.fem.static import StaticSolveError
     from sim.muscles.model import MuscleSolveError
@@ -421,7 +489,7 @@ def run(args) -> int:
     try:
         outcome = simulate_setup(setup, args)
     except (StaticSolveError, DynamicSolveError, MuscleSolveError) as exc:
-        raise CliError(str(exc)) from exc
+        raise SimulationFailed(failure_message(setup, args, exc)) from exc
     summary = summarize(setup, outcome, args)
     print(json.dumps(summary, indent=2) if args.json else format_text(summary))
     return 0 if summary["converged"] else 1
