@@ -522,10 +522,18 @@ def test_loading_over_a_plan_asks_and_redraws_every_step_after_the_first_changed
             idle(view)
             assert view.session.state()["steps"] == steps  # kept
     old = view.scene.get_handle_by_name("/postop/resected/tongue")
+    before_id, before_code = view.session_id, view.plan_code
     client.click(view.dialog[1])
     wait_for(lambda: "suture" not in view.drawn, "the loaded plan", 120)
     wait_for(lambda: "resection" in view.drawn, "the loaded plan's resection", 120)
     idle(view)
+    # the loaded plan is a new plan with its own code; the plan shown before is unchanged
+    # under its code (the load replaced it in its session, and its code opened the loaded one)
+    assert view.session_id != before_id and view.plan_code != before_code
+    kept = view.manager.get(before_id, before_code.split(".", 1)[1])
+    assert kept.state()["steps"] == steps
+    title, body = notes.pop()
+    assert title == "Loaded other.json as a new plan" and before_code in body, body
     done = view.session.state()["steps"]
     assert done[1]["inputs"]["points_mm"] == points[::-1]
     assert view.drawn["delineation"] == done[1]["inputs"]
@@ -762,3 +770,54 @@ def test_a_frame_that_comes_after_its_jobs_end_is_not_drawn(tab):
     idle(view)
     assert view.scene.get_handle_by_name("/postop/suture") is None
     assert view._streaming is None
+
+
+def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
+    """A plan file loading as a new plan (over a plan with recorded steps) keeps the tab
+    busy and cancellable, and a cancelled load leaves the tab on its plan; over a plan with
+    only the pre-op model, clicked points that are not recorded yet are dropped only once
+    the surgeon says so (they were dropped unasked)."""
+    _, server = ui
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        notes = []
+        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
+        idle(view)
+        view.points = [np.zeros(3)]  # a clicked point, not recorded
+        content = json.dumps(UP_TO_RESECTION).encode()
+        asked = view.dialog
+        view.act("load the plan", lambda: view._ask_load("plan.json", content))
+        wait_for(lambda: view.dialog is not asked, "the question about the points", 30)
+        client.click(view.dialog[2])  # keep the points
+        idle(view)
+        assert len(view.points) == 1 and view.done() == ["preop"]
+        asked = view.dialog
+        view.act("load the plan", lambda: view._ask_load("plan.json", content))
+        wait_for(lambda: view.dialog is not asked, "the question again", 30)
+        own = view.session_id
+        client.click(view.dialog[1])  # load it, into this plan: only its model is lost
+        wait_for(lambda: "resection" in view.drawn, "the loaded plan", 120)
+        idle(view)
+        assert view.session_id == own  # the points shown are the loaded plan's
+        assert not any(np.allclose(p, 0.0) for p in view.points)
+        steps = view.session.state()["steps"]
+        other = json.loads(content)
+        other["steps"][1]["inputs"]["points_mm"] = other["steps"][1]["inputs"]["points_mm"][::-1]
+        asked = view.dialog
+        view.act("load the plan", lambda: view._ask_load("other.json", json.dumps(other).encode()))
+        wait_for(lambda: view.dialog is not asked, "the load's question", 30)
+        client.click(view.dialog[1])
+        wait_for(lambda: view._pending_load is not None, "the load to start", 30)
+        assert view.state()["busy"] and view.state()["active_job"]["kind"] == "replay"
+        view.act("cancel", view._cancel)
+        wait_for(lambda: view._pending_load is None, "the load to end", 120)
+        idle(view)
+        assert view.session_id == own and view.session.state()["steps"] == steps
+        assert not view.state()["busy"] and "resection" in view.drawn
+        title, body = notes.pop()
+        assert "cancelled" in title and body == "The plan shown before was kept.", (title, body)
+    finally:
+        client.close()

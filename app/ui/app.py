@@ -119,6 +119,18 @@ def plan_code(session_id: str, token: str) -> str:
     return f"{session_id}.{token}"
 
 
+@dataclass
+class _PendingLoad:
+    """A plan file loading into a new session (:meth:`TabView._load_as_new_plan`)."""
+
+    name: str
+    session: Session
+    session_id: str
+    code: str
+    job_id: str = ""
+    unsubscribe: Callable[[], None] = lambda: None
+
+
 class TabView:
     """The scene, the panel and the session of one browser tab."""
 
@@ -165,6 +177,8 @@ class TabView:
         """The id of the running job whose suture frames are drawn (None: none runs)."""
         self._loading = False
         """That job loads a plan (its frames are the new plan's, the rest shown the old)."""
+        self._pending_load: _PendingLoad | None = None
+        """A plan file loading as a new plan (:meth:`_load_as_new_plan`), or None."""
         self._force_mm_per_n: float | None = None
         """Arrow length (mm) per newton of the suture being streamed."""
         self._state: dict | None = None
@@ -211,7 +225,7 @@ class TabView:
 
     def _busy_message(self) -> str:
         """What the tab's session is busy with, in words (not the job's id)."""
-        job = self.session.state()["active_job"]
+        job = self._session_state()["active_job"]
         doing = "a step" if job is None else JOB_LABELS.get(job["kind"], job["step"] or "a step")
         return f"the planner is still working on {doing}: wait for it, or press Cancel"
 
@@ -244,8 +258,18 @@ class TabView:
     def state(self) -> dict:
         """The session's state as last read by :meth:`sync_plan`."""
         if self._state is None:
-            self._state = self.session.state()
+            self._state = self._session_state()
         return self._state
+
+    def _session_state(self) -> dict:
+        """The session's state, busy with a plan file that loads as a new plan meanwhile
+        (the plan shown stays as it is until that is done)."""
+        state = self.session.state()
+        pending = self._pending_load
+        if pending is not None and not state["busy"]:
+            job = pending.session.job(pending.job_id) if pending.job_id else None
+            state = {**state, "busy": True, "active_job": job}
+        return state
 
     def done(self) -> list[str]:
         return [s["step"] for s in self.state()["steps"]]
@@ -315,7 +339,7 @@ class TabView:
                 self.scene.remove_by_name("/postop/suture")
                 self._show_latest_postop()
                 self._show_outcome()
-        self._state = self.session.state()
+        self._state = self._session_state()
         self._update_controls()
 
     # the plan
@@ -326,7 +350,7 @@ class TabView:
         ones before (a loaded plan with the same later inputs left the old plan's resection
         and outcome drawn); their inputs become the draft again. Then draw the new ones and
         refresh the preview of the draft."""
-        self._state = self.session.state()
+        self._state = self._session_state()
         done = {s["step"]: s["inputs"] for s in self._state["steps"]}
         drawn = list(self.drawn)  # in plan order
         changed = [i for i, n in enumerate(drawn) if done.get(n) != self.drawn[n]]
@@ -1133,7 +1157,7 @@ class TabView:
     def _resect(self) -> None:
         """Record the draft delineation and volume (light steps, in order) and start the
         resection job."""
-        done = [st["step"] for st in self.session.state()["steps"]]
+        done = [st["step"] for st in self._session_state()["steps"]]
         if "delineation" not in done:
             self.session.run_step("delineation", {"points_mm": self._points_mm()})
         if "resection_volume" not in done:
@@ -1221,7 +1245,7 @@ class TabView:
 
     def _rebuild_preop(self) -> None:
         volume = float(self.panel.element_volume.value)
-        state = self.session.state()
+        state = self._session_state()
         steps = state["steps"]
         if steps and steps[0]["inputs"].get("element_volume_mm3") == volume:
             return  # the model has this element size (the dropdown shows the recorded one)
@@ -1233,6 +1257,10 @@ class TabView:
         self.session.run_step("preop", {"element_volume_mm3": volume}, wait=False)
 
     def _cancel(self) -> None:
+        pending = self._pending_load
+        if pending is not None:
+            pending.session.cancel(pending.job_id)
+            return
         job = self.session.state()["active_job"]
         if job is None:
             raise ValueError("no step is running")
@@ -1258,6 +1286,19 @@ class TabView:
             ) from None
         if session.plan_problem is not None:  # saved by another version: kept, not shown
             raise ValueError(session.plan_problem)
+        if self._pending_load is not None:
+            raise ValueError("a plan file is loading as a new plan: wait for it, or press Cancel")
+        self._switch_to(session, session_id, code)
+        self.panel.resume_code.value = ""
+        job = self.state()["active_job"]
+        if job is not None:
+            self._show_job(job)
+        if not self.done() and not self.state()["busy"]:
+            self._start()  # a plan with no step yet (left before its pre-op model was made)
+
+    def _switch_to(self, session: Session, session_id: str, code: str) -> None:
+        """Show ``session`` (its plan code ``code``) instead of this tab's session, which
+        stays as it is, saved: the drawn steps and the draft go, the other's are drawn."""
         self._unsubscribe()
         for name in reversed(list(self.drawn)):
             DRAWERS[name].clear(self, self.drawn.pop(name))
@@ -1268,13 +1309,58 @@ class TabView:
         self._state = None
         self._unsubscribe = session.subscribe(self._on_event)
         self._show_session()
-        self.panel.resume_code.value = ""
         self.sync_plan()
-        job = self.state()["active_job"]
-        if job is not None:
+
+    def _load_as_new_plan(self, name: str, case: dict) -> None:
+        """Load a plan file into a new session, leaving the plan shown (and its code) as it
+        is: a load over a plan replaced it in its session, so the code the surgeon kept for
+        it opened the loaded plan instead, and its own steps were gone. The tab shows the
+        loaded plan once it has loaded; until then, the plan before (a failed or cancelled
+        load leaves the tab as it was)."""
+        session_id, token = self.manager.create()
+        session = self.manager.get(session_id, token)
+        pending = _PendingLoad(name, session, session_id, plan_code(session_id, token))
+        # (listening before the load starts: its only job, which may end at once)
+        pending.unsubscribe = session.subscribe(lambda event: self._on_load_event(pending, event))
+        self._pending_load = pending
+        try:
+            pending.job_id = session.replay(case).id
+        except Exception:
+            self._pending_load = None
+            pending.unsubscribe()
+            raise
+        self._state = None
+        self._show_job(session.job(pending.job_id))
+
+    def _on_load_event(self, pending: _PendingLoad, event: dict) -> None:
+        kind = event.get("type")
+        if kind == "job" and event["job"]["kind"] == "replay":  # the new session's only job
+            job = event["job"]
+            self.painter.post("job", lambda: self._show_load_job(pending, job))
+        elif kind == "frame":
+            self._on_event(event)  # the loaded plan's suture frames stream here meanwhile
+
+    def _show_load_job(self, pending: _PendingLoad, job: dict) -> None:
+        if self._pending_load is not pending:
+            return  # (an event of a load that has ended)
+        if job["status"] in ("queued", "running"):
             self._show_job(job)
-        if not self.done() and not self.state()["busy"]:
-            self._start()  # a plan with no step yet (left before its pre-op model was made)
+            return
+        self._pending_load = None
+        pending.unsubscribe()
+        self._state = None
+        if job["status"] != "done":
+            self._show_job(job)  # says the plan shown before was kept: it was
+            return
+        before = self.plan_code
+        self._switch_to(pending.session, pending.session_id, pending.code)
+        self._show_job(job)
+        self.notify(
+            f"Loaded {pending.name} as a new plan",
+            "It has its own plan code (see the panel). The plan shown before is unchanged "
+            f"and stays saved under its code: {before}",
+            error=False,
+        )
 
     def _save_plan(self, client: viser.ClientHandle) -> None:
         data = json.dumps(self.session.plan(), indent=2).encode()
@@ -1289,16 +1375,26 @@ class TabView:
         if self.state()["busy"]:
             self.notify("Cannot load the plan yet", self._busy_message(), error=False)
             return
-        if not [n for n in self.done() if n != "preop"]:
-            self.session.replay(case)
+        if not [n for n in self.done() if n != "preop"]:  # nothing recorded but the model
+            if not self.points:
+                self.session.replay(case)
+                return
+            self._ask(
+                f"Load {name}?",
+                f"The {len(self.points)} point(s) clicked so far are not recorded yet (they "
+                "are once you press Resect), so they are dropped for the loaded plan.",
+                ("Load it", "Keep the points"),
+                "load the plan",
+                lambda: self.session.replay(case),
+            )
             return
         self._ask(
             f"Load {name}?",
-            "The plan shown is replaced by the loaded one. It stays saved under its plan code "
-            "(Come back to a plan); save the plan file first to keep a copy of it as a file.",
+            "The loaded plan opens as a new plan, with its own plan code. The plan shown is "
+            "not changed: it stays saved under its code (Come back to a plan).",
             ("Load it", "Keep the plan shown"),
             "load the plan",
-            lambda: self.session.replay(case),
+            lambda: self._load_as_new_plan(name, case),
         )
 
     def _download_meshes(self, client: viser.ClientHandle) -> None:
