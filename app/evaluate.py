@@ -519,13 +519,23 @@ def paper_comparison(distances_mm: Mapping[str, Mapping[str, float]], side: str 
                 f"{cs.get('preop', 0):+.2f} mm)",
             }
         )
+        # a reversal needs the asymmetry first: where the post-op tongue already moves less
+        # far to the contralateral side, fibrosis reverses nothing (the report said "no
+        # asymmetry" and "fibrosis reverses that asymmetry: yes" in one table)
         reversed_ = [name[k] for k in fib if cs[name[k]] < 0]
         findings.append(
             {
                 "finding": f"fibrosis reverses that asymmetry ({contra} becomes the shorter side)",
-                "reproduced": bool(fib) and len(reversed_) == len(fib),
+                "reproduced": bool(fib) and cs["postop"] > 0 and len(reversed_) == len(fib),
                 "numbers": f"{contra} - {side} < 0 in {len(reversed_)} of {len(fib)} fibrosis "
-                "variants: " + ", ".join(f"{name[k]} {cs[name[k]]:+.2f} mm" for k in fib),
+                "variants: "
+                + ", ".join(f"{name[k]} {cs[name[k]]:+.2f} mm" for k in fib)
+                + (
+                    ""
+                    if cs["postop"] > 0
+                    else f"; without fibrosis {contra} - {side} is already "
+                    f"{cs['postop']:+.2f} mm: no asymmetry to reverse"
+                ),
             }
         )
     if fib and contra in loss and "down" in loss:

@@ -535,6 +535,16 @@ def test_paper_comparison_on_known_numbers():
     assert "closest variant 7mm_x6: right 30%, down 30%" in m["findings"][5]["numbers"]
     with pytest.raises(ValueError, match="side"):
         paper_comparison(d, side="top")
+    # without the asymmetry there is none to reverse: the post-op tongue already moves less
+    # far to the left here, so fibrosis that keeps the left the shorter reverses nothing
+    flat = {m: dict(row) for m, row in d.items()}
+    flat["left"]["postop"] = 8.9
+    f = {x["finding"]: x for x in paper_comparison(flat)["findings"]}
+    asym = [x for t, x in f.items() if t.startswith("without fibrosis")][0]
+    rev = [x for t, x in f.items() if t.startswith("fibrosis reverses")][0]
+    assert not asym["reproduced"] and not rev["reproduced"]
+    assert "3 of 3 fibrosis variants" in rev["numbers"]
+    assert "already -0.10 mm: no asymmetry to reverse" in rev["numbers"]
     # a midline resection has no contralateral side: only the fibrosis findings remain
     mid = paper_comparison(d, side="midline")
     assert [f["finding"] for f in mid["findings"]] == [f["finding"] for f in c["findings"][:2]]
