@@ -213,12 +213,40 @@ def _signed(value: float) -> str:
     return "0.0" if float(text) == 0.0 else text
 
 
+FINE_ELEMENT_VOLUME_MM3 = 16.0
+"""The paper's finest element volume, mm^3, at which its evaluation ran."""
+
+
+def coarse_mesh_note(element_volume_mm3) -> str | None:
+    """What a surgeon must know of results on elements coarser than the paper's 16 mm^3, or
+    None for 16 mm^3 and finer (or an unknown size). The numbers are the element-size
+    study's (README, ``benchmarks/results/element_size_2026-12-20.csv``): the largest
+    difference of one muscle's tip displacement from 16 mm^3."""
+    try:
+        v = float(element_volume_mm3)
+    except (TypeError, ValueError):
+        return None
+    if not v > FINE_ELEMENT_VOLUME_MM3 + 1e-9:
+        return None
+    return (
+        f"Coarse mesh ({v:g} mm³ elements): one muscle moves the tongue tip up to 2.4 mm "
+        "differently at 39 mm³ than at 16 mm³, and up to 3.7 mm at 141 mm³ (the element-size "
+        "study), so read these results for the direction of the effects and the workflow; "
+        "for millimetres, plan on 16 mm³ elements, as the paper did"
+    )
+
+
 def _warnings_html(warnings: list[str]) -> str:
     """A box listing what to check in this prediction, or nothing."""
     if not warnings:
         return ""
     items = "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
     return f'<div class="warnings"><b>Check before use:</b><ul>{items}</ul></div>'
+
+
+def _coarse_html(element_volume_mm3) -> str:
+    note = coarse_mesh_note(element_volume_mm3)
+    return "" if note is None else f'<div class="warnings coarse"><b>{html.escape(note)}.</b></div>'
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:
@@ -268,6 +296,7 @@ def render_html(results: Mapping, images: Mapping[str, bytes]) -> str:
 counselling, not a measurement. Model: Buchaillard et al. 2009 tongue (ArtiSynth Models),
 method after Voskuilen et al. 2019.</p>
 {_warnings_html(results.get("warnings", []))}
+{_coarse_html(results.get("element_volume_mm3"))}
 {figures}
 <h2>Tongue-tip travelled distance in the maneuver's direction (mm)</h2>
 {_table(travel_rows, ["maneuver"] + variants)}

@@ -154,3 +154,18 @@ def test_a_variant_keeps_its_colour_whatever_the_other_variants():
     for variants in (paper, paper[:3] + ["10mm_x12"] + paper[3:]):
         png = travel_chart_png({"up": {v: 5.0 for v in variants}})
         assert png.startswith(b"\x89PNG")
+
+
+def test_results_on_a_coarse_mesh_say_what_they_are_good_for():
+    """At 141 mm^3 the report showed only "element volume 141.0 mm³": nothing told the surgeon
+    that millimetres there are mesh error of up to a few mm (the element-size study)."""
+    from app.report import coarse_mesh_note
+
+    results = _results()
+    page = render_html(results, {})
+    assert 'class="warnings coarse"' in page and "Coarse mesh (141 mm³ elements)" in page
+    assert "plan on 16 mm³ elements" in page
+    for fine in (16, 16.0, 8, None, "?"):
+        assert coarse_mesh_note(fine) is None, fine
+        assert "coarse" not in render_html({**results, "element_volume_mm3": fine}, {})
+    assert "up to 3.7 mm at 141" in coarse_mesh_note(39)

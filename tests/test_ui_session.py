@@ -359,6 +359,7 @@ def test_maneuvers_progress_chart_and_table(tab):
     assert image.reshape(-1, 3).std(axis=0).min() > 10  # bars, not a blank image
     tables = [table_rows(t) for t in p.table.content.split("<table")[1:]]
     assert len(tables) == 2  # the travelled distance, then the deviation off the direction
+    assert "Coarse mesh (141 mm³ elements)" in p.table.content  # not for millimetres
     assert all(t[0] == ["variant", "left"] for t in tables)
     assert [r[0] for r in tables[0][1:]] == shown_variants
     shown, off = ([float(r[1]) for r in t[1:]] for t in tables)
@@ -819,5 +820,29 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
         assert not view.state()["busy"] and "resection" in view.drawn
         title, body = notes.pop()
         assert "cancelled" in title and body == "The plan shown before was kept.", (title, body)
+    finally:
+        client.close()
+
+
+def test_a_loaded_element_size_the_dropdown_does_not_offer_is_shown(ui):
+    """A plan file's element size that the dropdown does not offer (1 mm^3 in an audit) was
+    built but the box kept reading the size before (141)."""
+    _, server = ui
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        notes = []
+        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
+        idle(view)
+        case = {**CASE, "steps": [{"step": "preop", "inputs": {"element_volume_mm3": 100.0}}]}
+        view.act("load the plan", lambda: view._ask_load("p.json", json.dumps(case).encode()))
+        wait_for(lambda: view.drawn.get("preop", {}).get("element_volume_mm3") == 100.0, "it")
+        idle(view)
+        assert view.panel.element_volume.value == "100"
+        assert list(view.panel.element_volume.options) == ["16", "39", "100", "141"]
+        assert view.done() == ["preop"] and not notes  # shown, not rebuilt at another size
+        assert view.session.value("preop").voxel.element_volume == pytest.approx(100e-9)
     finally:
         client.close()

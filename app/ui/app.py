@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.report import coarse_mesh_note
 from app.session import Session, SessionError, SessionManager, validate_case
 from app.steps.maneuvers import PAPER_VARIANTS
 from app.steps.maneuvers import warnings_of as maneuver_warnings
@@ -645,8 +646,11 @@ class TabView:
         vm = value.voxel
         self.frame_bounds = value.surface.bounds
         recorded = f"{inputs.get('element_volume_mm3', vm.element_volume / MM**3):g}"
-        if recorded in p.element_volume.options:  # e.g. a loaded plan's element size
-            p.element_volume.value = recorded
+        if recorded not in p.element_volume.options:  # e.g. a loaded plan's 1 mm^3: shown
+            p.element_volume.options = tuple(
+                sorted({*p.element_volume.options, recorded}, key=float)
+            )
+        p.element_volume.value = recorded
         with self.client.atomic():
             tongue = draw.draw_surface(
                 s,
@@ -914,9 +918,19 @@ class TabView:
                     f'<p style="font-size:0.8em"><b>Check:</b> {html.escape(w)}.</p>'
                     for w in warnings
                 ),
+                *(
+                    f'<p style="font-size:0.8em"><b>{html.escape(note)}.</b></p>'
+                    for note in [coarse_mesh_note(self._element_volume_mm3())]
+                    if note
+                ),
             ]
         )
         self.warn("Check the maneuvers", warnings)
+
+    def _element_volume_mm3(self) -> float | None:
+        """The plan's FE element volume, mm^3 (its pre-op model's), or None."""
+        steps = self.state()["steps"]
+        return steps[0]["inputs"].get("element_volume_mm3") if steps else None
 
     def clear_maneuvers(self, inputs: dict) -> None:
         self.panel.chart.visible = False
