@@ -370,6 +370,15 @@ def test_planner_in_a_real_browser(ui, page, chromium, tmp_path):
     assert view.painter.idle(TIMEOUT)
     assert view.volume is not None, view.draft_error
     np.testing.assert_allclose(view.volume.halfway[0], down, atol=1e-12)
+    # the volume shows through the translucent tongue at its apex, 13 mm deep: translucent
+    # itself, it was hidden by the tongue's surface drawn before it (only the pink showed)
+    u, v = project(view.client.camera, view.volume.apex[None] * 1e3)[0].round().astype(int)
+
+    def bluish(s):
+        patch = s[v - 2 : v + 3, u - 2 : u + 3].reshape(-1, 3).astype(int)
+        return float(np.median(patch[:, 2] - patch[:, 0])) > 15
+
+    screenshot_when(page, bluish, "the resection volume's apex seen through the tongue")
 
     # resect through the page's button: the draft is recorded by the session, the job runs
     page.click(*wait_for(lambda: page.centre_of("1. Resect", "button"), "the Resect button"))

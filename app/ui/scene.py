@@ -228,9 +228,12 @@ def draw_resection_volume(
     faces: np.ndarray,
     closure_line: np.ndarray,
 ) -> viser.MeshHandle:
-    """The resection volume, translucent, under ``{root}/volume`` and its closure line (2, 3) m
-    in red under ``{root}/closure_line``."""
-    handle = draw_surface(scene, f"{root}/volume", vertices, faces, color=VOLUME, opacity=0.45)
+    """The resection volume under ``{root}/volume`` and its closure line (2, 3) m in red under
+    ``{root}/closure_line``. The volume is opaque: the renderer draws opaque meshes first and
+    blends the translucent tongue over them, so it shows through the tongue; translucent
+    itself (opacity 0.45), it was drawn after the tongue, whose surface had already hidden
+    it (only the part outside the tongue showed, at any tongue opacity)."""
+    handle = draw_surface(scene, f"{root}/volume", vertices, faces, color=VOLUME)
     scene.add_line_segments(
         f"{root}/closure_line",
         to_mm(np.reshape(closure_line, (1, 2, 3))),
