@@ -666,6 +666,11 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
     view, _, _, _, _ = tab
     _, server = ui
     assert view.plan_code.startswith(view.session_id + ".")
+    # a reload or a restart under the open tab starts a new plan: the panel's first line says
+    # where the saved ones are
+    assert "A plan saved earlier opens by its code (Come back to a plan)" in (
+        view.panel.status.content
+    )
     shown = view.panel.plan_code.content.split(": ", 1)[1].split(". It is saved")[0]
     assert shown.replace("`", "").replace(" ", "") == view.plan_code  # in wrapping pieces
     before = set(server.tabs.values())

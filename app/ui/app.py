@@ -192,7 +192,12 @@ class TabView:
         self.act("start", self._start)
 
     def _show_session(self) -> None:
-        self.panel.status.content = f"**glossplan** · session `{self.session_id}` · lengths in mm"
+        # a reload, or the planner's restart under an open tab, starts a new empty plan: say
+        # where the saved ones are (a surgeon's audit found the switch silent)
+        self.panel.status.content = (
+            f"**glossplan** · plan `{self.session_id}` · lengths in mm. A plan saved earlier "
+            "opens by its code (Come back to a plan)."
+        )
         # in pieces that wrap in the panel (one 60-character word ran out of it); pasted back,
         # the spaces between them do not count
         pieces = " ".join(
