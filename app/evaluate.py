@@ -195,13 +195,17 @@ def _cm3(v: float) -> float:
 
 def warnings_of(values: Mapping[str, Any]) -> list[str]:
     """What to check before trusting a plan's prediction (``results.json``'s ``warnings``):
-    the suture's (:func:`app.steps.suture.warnings_of`) and the maneuvers'
+    the resection's (:func:`app.steps.resection.warnings_of`), the suture's
+    (:func:`app.steps.suture.warnings_of`) and the maneuvers'
     (:func:`app.steps.maneuvers.warnings_of`)."""
     from app.steps import maneuvers as maneuvers_step
+    from app.steps import resection as resection_step
     from app.steps import suture as suture_step
 
-    return suture_step.warnings_of(values["suture"]) + maneuvers_step.warnings_of(
-        values["maneuvers"]
+    return (
+        resection_step.warnings_of(values["resection"])
+        + suture_step.warnings_of(values["suture"])
+        + maneuvers_step.warnings_of(values["maneuvers"])
     )
 
 

@@ -180,3 +180,27 @@ def test_bad_element_volume_is_a_revoxelization_error(tongue):
     with pytest.raises(RevoxelizationError, match="element volume") as info:
         resect(surface, resection_volume(surface, sel), -1.0, reference_attachments())
     assert info.value.code == "revoxelization_failed"
+
+
+def test_a_volume_that_leaves_the_tongue_again_or_crosses_the_midline_is_counted():
+    """A blind cut opens the surface once; one whose apex passes through the far face opens
+    it twice (an audit's volume tunnelled out of the tongue's other side unremarked); the
+    reach past y = 0 is measured from the side of most of the removed volume."""
+    from sim.resection import midline_crossing, wound_openings
+
+    box = grid_box((0.04, 0.04, 0.01), 4)
+
+    def cut(y0, y1, apex):
+        square = [[-0.01, y0, TOP], [0.01, y0, TOP], [0.01, y1, TOP], [-0.01, y1, TOP]]
+        sel = delineate(box, np.array(square))
+        p = ResectionParams(apex_depth=apex, halfway_scale=0.6, halfway_depth=0.4 * apex)
+        return resect(box, resection_volume(box, sel, p), 8 * MM3, box_attachments())
+
+    blind = cut(0.004, 0.016, 0.007)
+    assert wound_openings(blind) == 1 and midline_crossing(blind) == 0.0
+    through = cut(0.004, 0.016, 0.016)  # the apex 6 mm below the bottom face
+    assert wound_openings(through) == 2 and midline_crossing(through) == 0.0
+    across = cut(-0.004, 0.016, 0.007)
+    np.testing.assert_allclose(midline_crossing(across), 0.004, atol=1e-3)
+    mirrored = cut(-0.016, 0.004, 0.007)  # the same cut on the left: the same reach
+    np.testing.assert_allclose(midline_crossing(mirrored), midline_crossing(across), atol=1e-9)

@@ -851,3 +851,34 @@ def test_a_loaded_element_size_the_dropdown_does_not_offer_is_shown(ui):
         assert view.session.value("preop").voxel.element_volume == pytest.approx(100e-9)
     finally:
         client.close()
+
+
+def test_a_resection_that_tunnels_out_of_the_tongue_says_so(ui):
+    """An audit's volume (apex 40 mm, halfway scale 1.5 and depth 39.5 mm) left the tongue on
+    its other side: Resect removed 8,198 mm³ as a tunnel and nothing said so."""
+    _, server = ui
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        notes = []
+        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
+        idle(view)
+        case = json.loads(json.dumps(UP_TO_RESECTION))
+        case["steps"][2]["inputs"].update(
+            apex_depth_mm=40.0, halfway_scale=1.5, halfway_depth_mm=39.5
+        )
+        view.act("load the plan", lambda: view._ask_load("p.json", json.dumps(case).encode()))
+        wait_for(lambda: "resection" in view.drawn, "the resection", 120)
+        idle(view)
+        warned = [body for title, body in notes if title == "Check the resection"]
+        assert len(warned) == 1 and "opens the surface in 2 places" in warned[0], notes
+        assert "past the midline" in warned[0]
+        assert "**Check:** the resection volume leaves the tongue again" in (
+            view.panel.outcome_info.content
+        )
+        summary = view.session.state()["steps"][-1]["summary"]
+        assert len(summary["warnings"]) == 2
+    finally:
+        client.close()

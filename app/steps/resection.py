@@ -42,8 +42,31 @@ def compute(inputs: dict, previous: dict, progress):
     )
 
 
+def warnings_of(r) -> list[str]:
+    """What a surgeon should check in a resection: a volume that leaves the tongue again (a
+    tunnel, whose far opening the suture closes too) or that reaches past the midline."""
+    from sim.resection import midline_crossing, wound_openings
+
+    out = []
+    openings = wound_openings(r)
+    if openings > 1:
+        out.append(
+            f"the resection volume leaves the tongue again: the wound opens the surface in "
+            f"{openings} places, not only where it was delineated (a tunnel, e.g. out of the "
+            "other side); make the apex and halfway depths shallower"
+        )
+    crossing = midline_crossing(r)
+    if crossing > 0.0:
+        out.append(
+            f"the resection reaches {crossing / 1e-3:.0f} mm past the midline into the other "
+            "half of the tongue"
+        )
+    return out
+
+
 def summarize(r) -> dict:
     return {
+        "warnings": warnings_of(r),
         "original_volume_mm3": float(r.original_volume / MM3),
         "removed_volume_mm3": float(r.removed_volume / MM3),
         "remaining_volume_mm3": float(r.surface.volume / MM3),

@@ -37,6 +37,7 @@ from app.report import coarse_mesh_note
 from app.session import Session, SessionError, SessionManager, validate_case
 from app.steps.maneuvers import PAPER_VARIANTS
 from app.steps.maneuvers import warnings_of as maneuver_warnings
+from app.steps.resection import warnings_of as resection_warnings
 from app.steps.suture import warnings_of as suture_warnings
 from app.ui import scene as draw
 from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
@@ -744,12 +745,15 @@ class TabView:
                 visible=p.show_fe_mesh.value,
             )
             self._apply_opacity()
+        warnings = resection_warnings(resection)
         self._show_outcome(
             "resection",
             f"Resected {resection.removed_volume / MM**3:.0f} mm³ of "
             f"{resection.original_volume / MM**3:.0f} mm³; new FE mesh "
-            f"{vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm.",
+            f"{vm.mesh.element_count} elements of {vm.spacing / MM:.2f} mm."
+            + "".join(f"\n\n**Check:** {w}." for w in warnings),
         )
+        self.warn("Check the resection", warnings)
         if p.view_mode.value == "pre-op":
             p.view_mode.value = "side by side"
             self._apply_view_mode()

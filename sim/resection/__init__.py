@@ -27,7 +27,7 @@ from sim.resection.errors import (
     VolumeMissesSurfaceError,
 )
 from sim.resection.lateral_border import lateral_border_chain
-from sim.resection.subtract import Resection, resect
+from sim.resection.subtract import Resection, midline_crossing, resect, wound_openings
 from sim.resection.volume import (
     PARAMETER_RANGES,
     ClosureLine,
@@ -64,7 +64,9 @@ __all__ = [
     "dragged_apex",
     "dragged_halfway",
     "lateral_border_chain",
+    "midline_crossing",
     "resect",
     "resection_volume",
     "surface_index",
+    "wound_openings",
 ]

@@ -23,6 +23,10 @@ from sim.resection.volume import ClosureLine, ResectionVolume
 from sim.resection.winding import inside
 from sim.voxel import Attachments, VoxelMesh, VoxelMeshError, voxelize
 
+MIDLINE_CROSSING = 1e-3
+"""m: how far the resected piece may reach past the midline (y = 0) before
+:func:`midline_crossing` counts it (the built-in tongue's surface is mirror-symmetric about
+y = 0)."""
 MIN_REMOVED_VOLUME = 1e-9
 """Smallest overlap (m^3, 1 mm^3) of volume and tongue that counts as a resection."""
 VOLUME_TOLERANCE = 0.01
@@ -215,3 +219,31 @@ def resect(
         apex_surface_vertex=int(construction[-1]),
         volume=volume,
     )
+
+
+def wound_openings(r: Resection) -> int:
+    """How many separate openings the wound has in the tongue's surface: the boundary loops
+    of the wound's faces. One for a resection that enters the tongue where it was
+    delineated; two or more where the volume leaves the tongue again (a tunnel, e.g. out of
+    the other side), which no surgeon means and the suture closes at both ends."""
+    if not len(r.wound_faces):
+        return 0
+    f = np.asarray(r.surface.faces)[np.asarray(r.wound_faces)]
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    boundary = unique[counts == 1]
+    if not len(boundary):
+        return 0
+    return len(trimesh.graph.connected_components(boundary, min_len=1))
+
+
+def midline_crossing(r: Resection) -> float:
+    """m: how far the resected piece reaches past the midline (y = 0) into the side it was
+    not delineated on (that of most of its volume); 0 where it stays on its side, or within
+    :data:`MIDLINE_CROSSING` of the midline."""
+    v = np.asarray(r.removed.vertices)
+    if not len(v):
+        return 0.0
+    right = r.removed.center_mass[1] >= 0.0  # y > 0: the patient's right
+    reach = max(0.0, float(-v[:, 1].min() if right else v[:, 1].max()))
+    return reach if reach > MIDLINE_CROSSING else 0.0
