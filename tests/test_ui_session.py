@@ -149,6 +149,9 @@ def idle(view) -> None:
 def test_loaded_plan_shows_its_element_size(tab):
     view, _, _, _, _ = tab
     assert view.panel.element_volume.value == "141"
+    # and is seen from its side: the case's delineation is on the right (mean y 16 mm); the
+    # default front-left view showed it through the tongue
+    assert view.panel.look_from.value == "front-right"
     assert view.session.value("preop").voxel.element_volume == pytest.approx(141e-9)
 
 
@@ -688,6 +691,7 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
         for bad, words in (
             (view.plan_code[:-3], "no saved plan"),
             ("nonsense", "a dot"),
+            (f"{other.session_id}.{'x' * 24}", "no saved plan"),  # its own id, a wrong key
             (plan_code(foreign_id, foreign_token), "saved by another version of glossplan"),
         ):
             client.set(other.panel.resume_code, bad)
@@ -771,11 +775,18 @@ def test_a_frame_that_comes_after_its_jobs_end_is_not_drawn(tab):
     view.painter.post("hold", lambda: gate.wait(10))
     view._on_event({"type": "job", "job": {**job, "status": "running"}})
     view._on_event(frame)
-    view._on_event({"type": "job", "job": {**job, "status": "cancelled", "message": "x"}})
-    gate.set()
-    idle(view)
+    notes, recorder = [], view.client.add_notification
+    view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+    try:
+        view._on_event({"type": "job", "job": {**job, "status": "cancelled", "message": "x"}})
+        gate.set()
+        idle(view)
+    finally:
+        view.client.add_notification = recorder
     assert view.scene.get_handle_by_name("/postop/suture") is None
     assert view._streaming is None
+    # the notice said "suture cancelled" and the job's "cancelled" again
+    assert notes == [("Suture cancelled", "The plan is as it was before it.")]
 
 
 def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):

@@ -337,9 +337,15 @@ class TabView:
                 title = spec.title if spec is not None else label.capitalize()
                 self.notify(f"{title} failed", readable_error(job))
             elif status == "cancelled" and job["kind"] == "replay":
-                self.notify(f"{label} cancelled", "The plan shown before was kept.", error=False)
-            elif status == "cancelled":
-                self.notify(f"{label} cancelled", job["message"], error=False)
+                self.notify(
+                    f"{label.capitalize()} cancelled",
+                    "The plan shown before was kept.",
+                    error=False,
+                )
+            elif status == "cancelled":  # (its message said "cancelled" once more)
+                spec = self.specs.get(job["step"] or "")
+                title = spec.title if spec is not None else label.capitalize()
+                self.notify(f"{title} cancelled", "The plan is as it was before it.", error=False)
             if streamed:
                 self._force_mm_per_n = None  # the next suture scales its arrows afresh
             if status != "done" and streamed:  # a cancelled load's frames belong to no plan
@@ -696,6 +702,17 @@ class TabView:
         draw.draw_delineation(self.scene, "/plan/delineation", np.asarray(selection.chain))
         self._draw_selection()
         self._set_draft_error(None)
+        self._face_side(inputs["points_mm"])
+
+    def _face_side(self, points_mm) -> None:
+        """Turn a front-left or front-right view to the delineated side (a loaded plan of a
+        right-sided tumour was seen from the left, through the tongue); other views stay."""
+        from app.evaluate import resected_side
+
+        side = resected_side(points_mm)
+        p = self.panel
+        if side != "midline" and p.look_from.value in ("front-left", "front-right"):
+            p.look_from.value = f"front-{side}"
 
     def clear_delineation(self, inputs: dict) -> None:
         """Undone: the recorded points become the draft again."""
@@ -1299,7 +1316,7 @@ class TabView:
             raise ValueError(
                 "a plan code is the session id, a dot and its key, as this panel showed it"
             )
-        if session_id == self.session_id:
+        if code == self.plan_code:
             raise ValueError("this tab shows that plan already")
         try:
             session = self.manager.get(session_id, token)
