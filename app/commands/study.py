@@ -78,7 +78,10 @@ def _run_element_size(args) -> int:
         print(json.dumps(summary, indent=2))
         return 0
     print(f"Element-size study ({', '.join(f'{v:g}' for v in volumes)} mm^3) -> {out}")
-    print(f"  {'group':6s} {'exc':>5s} " + " ".join(f"{f'dx/dz {v:g}':>16s}" for v in volumes))
+    print(
+        "  tip displacement from rest in mm, x (negative: forward) / z (up), at each element volume"
+    )
+    print(f"  {'group':6s} {'exc':>5s} " + " ".join(f"{f'x/z {v:g} mm^3':>16s}" for v in volumes))
     for g in groups:
         if g in study.failed:
             print(f"  {g:6s} no equilibrium at any excitation level")
@@ -88,9 +91,12 @@ def _run_element_size(args) -> int:
             f"{r.tip_displacement[0] * 1e3:7.2f}/{r.tip_displacement[2] * 1e3:<7.2f}" for r in rows
         )
         print(f"  {g:6s} {rows[0].excitation:5.0%} {cells}")
-    for key in ("max_difference_16_39_mm", "max_difference_16_141_mm"):
+    for key, a, b in (("max_difference_16_39_mm", 16, 39), ("max_difference_16_141_mm", 16, 141)):
         if key in summary:
-            print(f"  {key.replace('_', ' ')}: {summary[key]:.2f}")
+            print(
+                f"  largest difference of a component between {a} and {b} mm^3: "
+                f"{summary[key]:.2f} mm"
+            )
     return 0
 
 
