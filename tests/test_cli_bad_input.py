@@ -320,3 +320,21 @@ def test_no_equilibrium_names_the_muscles_and_exits_1(capsys, monkeypatch):
     err = refused(capsys, ["simulate", "--model", "reference", "--gravity-only"], "gravity", 1)
     assert "no equilibrium under gravity on the reference hex mesh" in err
     assert "lower" not in err
+
+
+def test_excitation_file_errors_name_the_file_and_an_unnamed_column(capsys, tmp_path):
+    """A spreadsheet's trailing comma said "a field is not a number: ['0', '0', '']", and a
+    value out of range or an unknown muscle did not name the file (a review, 22 December)."""
+    base = ["simulate", "--model", "reference", "--dynamic", "0.02", "--excitations"]
+    trailing = tmp_path / "trailing.csv"
+    trailing.write_text("time,GGP,\n0,0,\n0.1,0.5,\n")
+    err = refused(capsys, [*base, str(trailing)], "column 3 of the header has no name")
+    assert str(trailing) in err
+    for text, words in (
+        ("time,GGP\n0,0\n0.2,1.5\n", "at time 0.2 s: excitation of 'GGP' must lie in [0, 1]"),
+        ("time,GGQ\n0,0\n0.2,0.5\n", "unknown muscle 'GGQ'"),
+    ):
+        f = tmp_path / "mine.csv"
+        f.write_text(text)
+        err = refused(capsys, [*base, str(f)], words)
+        assert err.count(str(f)) == 1, err

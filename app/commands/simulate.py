@@ -411,14 +411,20 @@ def muscle_setup(args, material) -> SimulationSetup:
     """Static muscle run: the tongue model's FE model at the --muscle excitations, its string
     muscles as extra forces (for --excitations, the loads are rebuilt per step)."""
     from sim.fem.loads import Loads
-    from sim.muscles.model import excitation_vector, fe_model, string_terms
+    from sim.muscles.model import ExcitationError, excitation_vector, fe_model, string_terms
 
     tm = _tongue(args)
     u = excitation_vector(tm.bundle_names, dict(parse_muscles(args.muscle)))
     if args.excitations is not None:
         from sim.muscles.schedule import read_schedule
 
-        read_schedule(args.excitations).validate(tm.bundle_names)
+        try:
+            read_schedule(args.excitations).validate(tm.bundle_names)
+        except ExcitationError as exc:  # (read_schedule's own errors name the file already)
+            text = str(exc)
+            raise ExcitationError(
+                text if text.startswith(str(args.excitations)) else f"{args.excitations}: {text}"
+            ) from None
     model = fe_model(tm, u, not args.no_gravity, material)
     label = (
         "reference hex mesh (Buchaillard 2009), string muscles"

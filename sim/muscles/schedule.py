@@ -77,6 +77,11 @@ def read_schedule(path: str | Path) -> ExcitationSchedule:
     if not rows:
         raise ExcitationError(f"{path}: empty excitation file")
     header = [c.strip() for c in rows[0]]
+    if "" in header:  # e.g. a spreadsheet's trailing comma: every row then ends empty
+        raise ExcitationError(
+            f"{path}: column {header.index('') + 1} of the header has no name (a trailing "
+            "comma?); name every column"
+        )
     if "time" not in header:
         raise ExcitationError(f"{path}: no 'time' column (columns: {header})")
     if len(header) < 2:
