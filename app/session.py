@@ -881,11 +881,10 @@ class Session:
 
 def _plan_problem(records: Sequence[StepRecord], steps: Sequence[StepSpec]) -> str | None:
     """Why this version cannot compute the stored plan ``records`` (not a prefix of the step
-    order ``steps``), or None when it can."""
+    order ``steps``, or a step whose inputs this version's schema refuses), or None when it
+    can."""
     names = [s.name for s in steps]
     problem = None
-    if len(records) > len(names):
-        problem = f"it has {len(records)} steps, where this version's plan has {len(names)}"
     for i, r in enumerate(records[: len(names)]):
         if r.name != names[i]:
             known = "" if r.name in names else ", a step this version does not know"
@@ -894,6 +893,13 @@ def _plan_problem(records: Sequence[StepRecord], steps: Sequence[StepSpec]) -> s
                 f"{names[i]!r}"
             )
             break
+        try:  # the same step with inputs of another version (computing them failed: a 500)
+            steps[i].normalize(r.inputs)
+        except ValueError as exc:
+            problem = f"its step {i + 1} ({r.name!r}) has inputs this version does not take: {exc}"
+            break
+    if problem is None and len(records) > len(names):
+        problem = f"it has {len(records)} steps, where this version's plan has {len(names)}"
     if problem is None:
         return None
     return (

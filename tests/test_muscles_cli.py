@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -157,7 +158,10 @@ def test_text_output_shows_the_bundles_as_the_model_takes_them(capsys):
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "bundles excited:   GGP_L 100%, GGP_R 50%" in out
-    assert "1 load step)" in out or "load steps)" in out
+    steps = re.search(r"Newton iterations, (\d+) load steps?\)", out)
+    assert steps is not None, out
+    n = int(steps.group(1))
+    assert steps.group(0).endswith("step)" if n == 1 else "steps)")
     assert main([*argv, "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["bundle_excitations"] == {"GGP_L": 1.0, "GGP_R": 0.5}

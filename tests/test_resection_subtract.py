@@ -204,3 +204,5 @@ def test_a_volume_that_leaves_the_tongue_again_or_crosses_the_midline_is_counted
     np.testing.assert_allclose(midline_crossing(across), 0.004, atol=1e-3)
     mirrored = cut(-0.016, 0.004, 0.007)  # the same cut on the left: the same reach
     np.testing.assert_allclose(midline_crossing(mirrored), midline_crossing(across), atol=1e-9)
+    centred = cut(-0.008, 0.008, 0.007)  # drawn across the midline: no other half to reach
+    assert wound_openings(centred) == 1 and midline_crossing(centred) == 0.0

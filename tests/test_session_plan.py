@@ -380,6 +380,7 @@ def test_a_maneuvers_summary_saved_with_the_straight_line_measure_reads_as_now(t
         (["preop", "tongue_scan"], "its step 2 is 'tongue_scan', a step this version does not"),
         (["preop", "resection"], "its step 2 is 'resection', where this version's step 2"),
         ([*(s.name for s in registry()), "report"], "it has 8 steps, where this version's plan"),
+        (["preop*"], "its step 1 ('preop') has inputs this version does not take"),
     ],
 )
 def test_a_plan_saved_by_another_version_is_kept_and_read_only(tmp_path, names, words):
@@ -393,7 +394,17 @@ def test_a_plan_saved_by_another_version_is_kept_and_read_only(tmp_path, names, 
     m = SessionManager(store)
     try:
         session_id, token = m.create()
-        records = [StepRecord(n, {"k": i}, {"v": i}) for i, n in enumerate(names)]
+        # inputs this version takes (the case's, or the defaults), except for "name*"
+        known = {st["step"]: st["inputs"] for st in STEPS}
+        records = [
+            StepRecord(
+                n.rstrip("*"),
+                {"element_size_mm": 5} if n.endswith("*") else known.get(n, {}),
+                {"v": i},
+            )
+            for i, n in enumerate(names)
+        ]
+        names = [n.rstrip("*") for n in names]
         store.replace_plan(session_id, records, "other-version-job")
         m.close()
         m = SessionManager(store)  # as this version, started later, reads it

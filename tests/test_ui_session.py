@@ -490,7 +490,7 @@ def test_refused_and_failed_steps_are_readable_notifications(tab, monkeypatch):
     assert "fibrotic" not in words and "Sutured with" in words and "Resected" in words
 
 
-def test_loading_over_a_plan_asks_and_redraws_every_step_after_the_first_changed(tab):
+def test_loading_over_a_plan_asks_and_opens_the_file_as_a_new_plan(tab):
     """Load plan replaced a finished plan unasked. And a plan whose delineation differs but
     whose later inputs are the same kept the old plan's resection and words drawn (only steps
     whose own inputs changed were redrawn). Files that are no plan are refused in words."""
@@ -811,6 +811,14 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
         client.click(view.dialog[2])  # keep the points
         idle(view)
         assert len(view.points) == 1 and view.done() == ["preop"]
+        # a file of a pre-op model alone drops no point: loaded without a question
+        model_only = {**UP_TO_RESECTION, "steps": UP_TO_RESECTION["steps"][:1]}
+        wait_for(lambda: view.dialog is None, "the answer to close the question", 30)
+        view.act("load the plan", lambda: view._ask_load("m.json", json.dumps(model_only).encode()))
+        idle(view)
+        wait_for(lambda: not view.state()["busy"], "the model-only load", 60)
+        idle(view)
+        assert view.dialog is None and len(view.points) == 1 and view.done() == ["preop"]
         asked = view.dialog
         view.act("load the plan", lambda: view._ask_load("plan.json", content))
         wait_for(lambda: view.dialog is not asked, "the question again", 30)
@@ -829,13 +837,39 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
         client.click(view.dialog[1])
         wait_for(lambda: view._pending_load is not None, "the load to start", 30)
         assert view.state()["busy"] and view.state()["active_job"]["kind"] == "replay"
-        view.act("cancel", view._cancel)
+        # the load's last event must not be lost to a job event of the plan shown (both were
+        # posted to the painter under one key, the later in the earlier's place: the tab
+        # stayed busy for good)
+        pending, gate = view._pending_load, threading.Event()
+        view.painter.post("hold", lambda: gate.wait(30))
+        try:
+            view._cancel()  # what the Cancel button runs
+            wait_for(
+                lambda: pending.session.job(pending.job_id)["status"] == "cancelled",
+                "the load cancelled",
+                60,
+            )
+            time.sleep(0.3)  # (its event is posted as the job ends)
+            view._on_event({"type": "job", "job": view.session.jobs()[-1]})
+        finally:
+            gate.set()
         wait_for(lambda: view._pending_load is None, "the load to end", 120)
         idle(view)
         assert view.session_id == own and view.session.state()["steps"] == steps
         assert not view.state()["busy"] and "resection" in view.drawn
         title, body = notes.pop()
         assert "cancelled" in title and body == "The plan shown before was kept.", (title, body)
+        # a tab closed while a load runs stops it and lets its session go (its code was never
+        # shown, so nobody could reach it; subscribed, it stayed in memory for good)
+        asked = view.dialog
+        view.act("load the plan", lambda: view._ask_load("other.json", json.dumps(other).encode()))
+        wait_for(lambda: view.dialog is not asked, "the load's question again", 30)
+        client.click(view.dialog[1])
+        wait_for(lambda: view._pending_load is not None, "the second load to start", 30)
+        pending = view._pending_load
+        client.close()
+        wait_for(lambda: pending.session.job(pending.job_id)["status"] == "cancelled", "stop", 60)
+        assert pending.session._subscribers == []  # noqa: SLF001
     finally:
         client.close()
 

@@ -19,6 +19,7 @@ them.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import io
 import json
@@ -34,7 +35,7 @@ import numpy as np
 import viser
 
 from app.report import coarse_mesh_note
-from app.session import Session, SessionError, SessionManager, validate_case
+from app.session import Conflict, Session, SessionError, SessionManager, validate_case
 from app.steps.maneuvers import PAPER_VARIANTS
 from app.steps.maneuvers import warnings_of as maneuver_warnings
 from app.steps.resection import warnings_of as resection_warnings
@@ -42,7 +43,7 @@ from app.steps.suture import warnings_of as suture_warnings
 from app.ui import scene as draw
 from app.ui.muscle_glyphs import group_of, z_to_direction_wxyz
 from app.ui.painter import Painter
-from app.ui.panel import Panel, build_panel, set_enabled, volume_summary
+from app.ui.panel import ELEMENT_VOLUMES_MM3, Panel, build_panel, set_enabled, volume_summary
 from app.worker import INTERNAL_ERROR
 from sim.reference import GROUPS, load_palate
 
@@ -256,6 +257,11 @@ class TabView:
 
     def close(self) -> None:
         self._unsubscribe()
+        pending, self._pending_load = self._pending_load, None
+        if pending is not None:  # a load nobody will see: stop it and let its session go
+            pending.unsubscribe()
+            with contextlib.suppress(SessionError):
+                pending.session.cancel(pending.job_id)
         self.painter.close()
 
     def _start(self) -> None:
@@ -658,10 +664,10 @@ class TabView:
         vm = value.voxel
         self.frame_bounds = value.surface.bounds
         recorded = f"{inputs.get('element_volume_mm3', vm.element_volume / MM**3):g}"
-        if recorded not in p.element_volume.options:  # e.g. a loaded plan's 1 mm^3: shown
-            p.element_volume.options = tuple(
-                sorted({*p.element_volume.options, recorded}, key=float)
-            )
+        # a loaded plan's size that the dropdown does not offer (1 mm^3) is shown, while it is
+        options = tuple(sorted({*ELEMENT_VOLUMES_MM3, recorded}, key=float))
+        if tuple(p.element_volume.options) != options:
+            p.element_volume.options = options
         p.element_volume.value = recorded
         with self.client.atomic():
             tongue = draw.draw_surface(
@@ -1299,7 +1305,8 @@ class TabView:
     def _cancel(self) -> None:
         pending = self._pending_load
         if pending is not None:
-            pending.session.cancel(pending.job_id)
+            with contextlib.suppress(Conflict):  # (finished meanwhile: it shows as it ends)
+                pending.session.cancel(pending.job_id)
             return
         job = self.session.state()["active_job"]
         if job is None:
@@ -1375,8 +1382,9 @@ class TabView:
     def _on_load_event(self, pending: _PendingLoad, event: dict) -> None:
         kind = event.get("type")
         if kind == "job" and event["job"]["kind"] == "replay":  # the new session's only job
-            job = event["job"]
-            self.painter.post("job", lambda: self._show_load_job(pending, job))
+            job = event["job"]  # (its own key: a job event of the plan shown, posted as
+            # "job", would take the place of the load's last one, and the tab stay busy)
+            self.painter.post("load-job", lambda: self._show_load_job(pending, job))
         elif kind == "frame":
             self._on_event(event)  # the loaded plan's suture frames stream here meanwhile
 
@@ -1416,7 +1424,8 @@ class TabView:
             self.notify("Cannot load the plan yet", self._busy_message(), error=False)
             return
         if not [n for n in self.done() if n != "preop"]:  # nothing recorded but the model
-            if not self.points:
+            drops_points = any(st["step"] == "delineation" for st in case.get("steps", []))
+            if not (self.points and drops_points):
                 self.session.replay(case)
                 return
             self._ask(

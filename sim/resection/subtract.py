@@ -27,6 +27,10 @@ MIDLINE_CROSSING = 1e-3
 """m: how far the resected piece may reach past the midline (y = 0) before
 :func:`midline_crossing` counts it (the built-in tongue's surface is mirror-symmetric about
 y = 0)."""
+MIDLINE_CENTRE = 3e-3
+"""m: a resection delineated this close to the midline is a midline resection, which has no
+other half to reach into (as a delineation within 3 mm of it has no resected side,
+:data:`app.evaluate.MIDLINE_MM`)."""
 MIN_REMOVED_VOLUME = 1e-9
 """Smallest overlap (m^3, 1 mm^3) of volume and tongue that counts as a resection."""
 VOLUME_TOLERANCE = 0.01
@@ -222,28 +226,31 @@ def resect(
 
 
 def wound_openings(r: Resection) -> int:
-    """How many separate openings the wound has in the tongue's surface: the boundary loops
-    of the wound's faces. One for a resection that enters the tongue where it was
-    delineated; two or more where the volume leaves the tongue again (a tunnel, e.g. out of
-    the other side), which no surgeon means and the suture closes at both ends."""
-    if not len(r.wound_faces):
-        return 0
-    f = np.asarray(r.surface.faces)[np.asarray(r.wound_faces)]
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    boundary = unique[counts == 1]
-    if not len(boundary):
-        return 0
-    return len(trimesh.graph.connected_components(boundary, min_len=1))
+    """How many separate openings the wound has in the tongue's surface: its rim loops
+    (:func:`sim.suture.rim.rim_loops`, the loops the suture closes). One for a resection that
+    enters the tongue where it was delineated; two or more where the volume leaves the
+    tongue again (a tunnel, e.g. out of the other side), which no surgeon means and the
+    suture closes at both ends."""
+    from sim.suture.rim import rim_loops  # (the suture's own loops: the same count)
+
+    wound = np.zeros(len(r.surface.faces), dtype=bool)
+    wound[np.asarray(r.wound_faces, dtype=np.int64)] = True
+    return len(rim_loops(r.surface.faces, wound)) if wound.any() else 0
 
 
 def midline_crossing(r: Resection) -> float:
-    """m: how far the resected piece reaches past the midline (y = 0) into the side it was
-    not delineated on (that of most of its volume); 0 where it stays on its side, or within
-    :data:`MIDLINE_CROSSING` of the midline."""
+    """m: how far the resected piece reaches past the midline (y = 0) into the other half of
+    the tongue than the delineated one (the side of the mean of the rim vertices nearest the
+    delineation, ``border_rim``; else of the piece's centre of mass); 0 where it stays on its
+    side, within :data:`MIDLINE_CROSSING` of the midline, or for a midline resection (that
+    mean within :data:`MIDLINE_CENTRE` of y = 0: drawn across the midline on purpose)."""
     v = np.asarray(r.removed.vertices)
     if not len(v):
         return 0.0
-    right = r.removed.center_mass[1] >= 0.0  # y > 0: the patient's right
+    rim = np.asarray(r.surface.vertices)[np.asarray(r.border_rim, dtype=np.int64)]
+    centre = float(rim[:, 1].mean() if len(rim) else r.removed.center_mass[1])
+    if abs(centre) <= MIDLINE_CENTRE:
+        return 0.0
+    right = centre > 0.0  # y > 0: the patient's right
     reach = max(0.0, float(-v[:, 1].min() if right else v[:, 1].max()))
     return reach if reach > MIDLINE_CROSSING else 0.0
