@@ -9,6 +9,7 @@ for refused actions and failed jobs."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -138,6 +139,23 @@ def tab(ui):
         wait_for(lambda: "resection" in view.drawn, "the loaded plan")
         assert view.painter.idle(30)
         yield view, client, notes, files, events
+    finally:
+        client.close()
+
+
+@contextlib.contextmanager
+def new_tab(server):
+    """A new tab of the planner (a headless client) with its pre-op model drawn: (view,
+    client, notes), its notifications recorded in notes as (title, body)."""
+    before = set(server.tabs.values())
+    client = HeadlessClient(server.get_port())
+    try:
+        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
+        notes = []
+        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
+        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
+        idle(view)
+        yield view, client, notes
     finally:
         client.close()
 
@@ -676,13 +694,7 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
     )
     shown = view.panel.plan_code.content.split(": ", 1)[1].split(". It is saved")[0]
     assert shown.replace("`", "").replace(" ", "") == view.plan_code  # in wrapping pieces
-    before = set(server.tabs.values())
-    client = HeadlessClient(server.get_port())
-    try:
-        other = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
-        notes = []
-        other.client.add_notification = lambda title, body, **kw: notes.append((title, body))
-        wait_for(lambda: "preop" in other.drawn, "the new tab's own pre-op model")
+    with new_tab(server) as (other, client, notes):
         own = other.session_id
         foreign_id, foreign_token = view.manager.create()  # saved by another version
         view.manager.store.replace_plan(
@@ -711,8 +723,6 @@ def test_a_new_tab_comes_back_to_a_plan_by_its_code(ui, tab):
         assert list(other.drawn) == list(view.drawn)
         assert other.panel.element_volume.value == "141"
         assert view.session_id in other.panel.status.content and not notes
-    finally:
-        client.close()
 
 
 def test_readable_error_of_failed_jobs():
@@ -795,14 +805,7 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
     only the pre-op model, clicked points that are not recorded yet are dropped only once
     the surgeon says so (they were dropped unasked)."""
     _, server = ui
-    before = set(server.tabs.values())
-    client = HeadlessClient(server.get_port())
-    try:
-        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
-        notes = []
-        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
-        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
-        idle(view)
+    with new_tab(server) as (view, client, notes):
         view.points = [np.zeros(3)]  # a clicked point, not recorded
         content = json.dumps(UP_TO_RESECTION).encode()
         asked = view.dialog
@@ -870,22 +873,13 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
         client.close()
         wait_for(lambda: pending.session.job(pending.job_id)["status"] == "cancelled", "stop", 60)
         assert pending.session._subscribers == []  # noqa: SLF001
-    finally:
-        client.close()
 
 
 def test_a_loaded_element_size_the_dropdown_does_not_offer_is_shown(ui):
     """A plan file's element size that the dropdown does not offer (1 mm^3 in an audit) was
     built but the box kept reading the size before (141)."""
     _, server = ui
-    before = set(server.tabs.values())
-    client = HeadlessClient(server.get_port())
-    try:
-        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
-        notes = []
-        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
-        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
-        idle(view)
+    with new_tab(server) as (view, client, notes):
         case = {**CASE, "steps": [{"step": "preop", "inputs": {"element_volume_mm3": 100.0}}]}
         view.act("load the plan", lambda: view._ask_load("p.json", json.dumps(case).encode()))
         wait_for(lambda: view.drawn.get("preop", {}).get("element_volume_mm3") == 100.0, "it")
@@ -894,22 +888,13 @@ def test_a_loaded_element_size_the_dropdown_does_not_offer_is_shown(ui):
         assert list(view.panel.element_volume.options) == ["16", "39", "100", "141"]
         assert view.done() == ["preop"] and not notes  # shown, not rebuilt at another size
         assert view.session.value("preop").voxel.element_volume == pytest.approx(100e-9)
-    finally:
-        client.close()
 
 
 def test_a_resection_that_tunnels_out_of_the_tongue_says_so(ui):
     """An audit's volume (apex 40 mm, halfway scale 1.5 and depth 39.5 mm) left the tongue on
     its other side: Resect removed 8,198 mm³ as a tunnel and nothing said so."""
     _, server = ui
-    before = set(server.tabs.values())
-    client = HeadlessClient(server.get_port())
-    try:
-        view = wait_for(lambda: next(iter(set(server.tabs.values()) - before), None), "a tab")
-        notes = []
-        view.client.add_notification = lambda title, body, **kw: notes.append((title, body))
-        wait_for(lambda: "preop" in view.drawn, "the pre-op model")
-        idle(view)
+    with new_tab(server) as (view, client, notes):
         case = json.loads(json.dumps(UP_TO_RESECTION))
         case["steps"][2]["inputs"].update(
             apex_depth_mm=40.0, halfway_scale=1.5, halfway_depth_mm=39.5
@@ -925,5 +910,3 @@ def test_a_resection_that_tunnels_out_of_the_tongue_says_so(ui):
         )
         summary = view.session.state()["steps"][-1]["summary"]
         assert len(summary["warnings"]) == 2
-    finally:
-        client.close()
