@@ -3,9 +3,12 @@
 :func:`start_ui` starts the server on a :class:`app.session.SessionManager`. Each tab (viser
 client) gets a :class:`TabView`: its own scene (``client.scene``), its own panel
 (``client.gui``) and its own session, created through the manager exactly as the HTTP API
-creates one. Every plan change goes through that session (``run_step``, ``undo``, ``replay``,
-``cancel``); the tab keeps no plan state, only the draft the surgeon is still editing (the
-clicked points, the volume parameters and drags of the next steps) and what it has drawn.
+creates one; it shows another session instead when the surgeon opens a plan by its code, or
+loads a plan file over a plan with steps (into a new session, so that the plan shown stays
+saved as it is). Every plan change goes through the session shown (``run_step``, ``undo``,
+``replay``, ``cancel``); the tab keeps no plan state, only the draft the surgeon is still
+editing (the clicked points, the volume parameters and drags of the next steps) and what it
+has drawn.
 
 Live previews of a draft run the plan step's own computation (``StepSpec.compute``, the code
 ``run_step`` runs) on the values of the done steps, without recording anything; see
