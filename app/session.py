@@ -487,11 +487,16 @@ class Session:
             done = list(self._records)
 
         def task(progress: Progress) -> None:
+            # half the bar for restoring the earlier steps' values where some must be
+            # recomputed; none where all are in memory (the bar jumped to 50 % at a suture's
+            # first frame)
+            with self._lock:
+                split = 0.0 if len(self._values) >= index else 0.5
             values = self._ensure_values(
-                index, revision, _SubProgress(progress, 0, 0.5, "restoring")
+                index, revision, _SubProgress(progress, 0, split, "restoring")
             )
             previous = {r.name: v for r, v in zip(done, values, strict=True)}
-            value = spec.compute(normalized, previous, _SubProgress(progress, 0.5, 1.0, name))
+            value = spec.compute(normalized, previous, _SubProgress(progress, split, 1.0, name))
             record = StepRecord(name, normalized, spec.summarize(value))
 
             def commit() -> None:

@@ -162,6 +162,43 @@ def test_busy_while_a_heavy_step_runs(manager):
     m.close()
 
 
+def test_a_step_whose_earlier_values_are_in_memory_has_the_whole_progress_bar(tmp_path):
+    """A step's own progress took the bar's second half even when nothing had to be
+    restored first: a suture's first frame jumped it to 50 %. With the earlier values in
+    memory the step's fraction is the job's; after a restart, restoring takes the first half."""
+
+    def reporting(inputs, previous, progress):
+        progress(0.2, "a fifth")
+        return 1.0
+
+    step = StepSpec(
+        "report", "Report", True, {"type": "object", "properties": {}}, reporting, lambda v: {}
+    )
+    store = Store(tmp_path)
+    m = SessionManager(store, steps=(registry()[0], step))
+    try:
+        session_id, token = m.create()
+        s = m.get(session_id, token)
+        s.run_step("preop", STEPS[0]["inputs"])
+        seen = []
+        s.subscribe(lambda e: e["type"] == "job" and seen.append(e["job"]["progress"]))
+        job = s.run_step("report", {})
+        assert job.wait(60) and job.status == "done"
+        assert 0.2 in seen and not any(0.2 < p < 1.0 for p in seen), seen
+        s.undo()
+        m.close()
+        m = SessionManager(store, steps=(registry()[0], step))  # a restart: nothing cached
+        s = m.get(session_id, token)
+        seen.clear()
+        s.subscribe(lambda e: e["type"] == "job" and seen.append(e["job"]["progress"]))
+        job = s.run_step("report", {})
+        assert job.wait(120) and job.status == "done"
+        np.testing.assert_allclose(0.5 + 0.5 * 0.2, [p for p in seen if 0.5 < p < 1.0][0])
+    finally:
+        m.close()
+        store.close()
+
+
 def test_restart_recomputes_identical_values_and_reports_stale_jobs(tmp_path, caplog):
     store = Store(tmp_path)
     m = SessionManager(store)
