@@ -326,7 +326,8 @@ def _checked_volume(vertices: np.ndarray, faces: np.ndarray, walls_from: int) ->
     if crossings:
         raise InvalidVolumeError(
             f"the resection volume folds onto itself ({crossings} crossing edges); move the "
-            "halfway vertices or the apex back, or make the halfway plane deeper"
+            "halfway vertices or the apex back, make the halfway scale smaller, or the "
+            "halfway plane deeper"
         )
     return volume
 
