@@ -189,7 +189,8 @@ def build_panel(gui: viser.GuiApi, groups: tuple[str, ...]) -> Panel:
             *force,
             marks=((force[3], f"{force[3]:g}"),),
             hint="magnitude of each point force pulling the wound's walls together; it fades "
-            "within the decay length of its target",
+            "within the decay length of its target. The pull stops once the walls touch and "
+            "the knots then close the wound, so for most wounds the force changes little",
         )
         suture = gui.add_button("2. Suture", icon=viser.Icon.NEEDLE)
         build_postop = gui.add_button("3. Build post-op model", icon=viser.Icon.CUBE)
