@@ -555,7 +555,15 @@ def test_loading_over_a_plan_asks_and_opens_the_file_as_a_new_plan(tab):
     kept = view.manager.get(before_id, before_code.split(".", 1)[1])
     assert kept.state()["steps"] == steps
     title, body = notes.pop()
-    assert title == "Loaded other.json as a new plan" and before_code in body, body
+    assert title == "Loaded other.json as a new plan" and "Come back to a plan" in body, body
+    # the code of the plan before stays in the panel (only a notification that closed after
+    # 5 s, cut short on screen, had it)
+    listed = view.panel.plan_code.content.split("showed before it, the latest first: ")[1]
+    assert listed.replace("`", "").replace(" ", "").rstrip(".") == before_code
+    # and the progress line is the plan's own (it kept "loading the plan · done")
+    assert view.panel.progress_label.content.startswith("**Resection** · done"), (
+        view.panel.progress_label.content
+    )
     done = view.session.state()["steps"]
     assert done[1]["inputs"]["points_mm"] == points[::-1]
     assert view.drawn["delineation"] == done[1]["inputs"]
@@ -860,6 +868,7 @@ def test_a_cancelled_load_leaves_the_plan_and_draft_points_ask_first(ui):
         idle(view)
         assert view.session_id == own and view.session.state()["steps"] == steps
         assert not view.state()["busy"] and "resection" in view.drawn
+        assert view.panel.progress_label.content.startswith("**Resection** · done")
         title, body = notes.pop()
         assert "cancelled" in title and body == "The plan shown before was kept.", (title, body)
         # a tab closed while a load runs stops it and lets its session go (its code was never

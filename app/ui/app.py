@@ -119,6 +119,16 @@ def in_panel_words(message: str) -> str:
     return f"{CONTROL_LABELS[found.group(1)]}: {found.group(2)}"
 
 
+EARLIER_CODES = 3
+"""How many codes of plans shown before the panel lists."""
+
+
+def _code_pieces(code: str) -> str:
+    """A plan code in pieces that wrap in the panel (one 60-character word ran out of it);
+    pasted back, the spaces between them do not count."""
+    return " ".join(f"`{code[i : i + 20]}`" for i in range(0, len(code), 20))
+
+
 def plan_code(session_id: str, token: str) -> str:
     """The code a surgeon keeps to come back to a plan (:meth:`TabView._resume`): the session
     id and its token, joined by a dot (neither contains one)."""
@@ -153,6 +163,8 @@ class TabView:
         self.session: Session = manager.get(self.session_id, token)
         self.plan_code = plan_code(self.session_id, token)
         """What brings a tab back to this session (:meth:`_resume`): its id and token."""
+        self.earlier_codes: list[str] = []
+        """The codes of the plans this tab showed before the one shown, the latest first."""
         self.drawn: dict[str, dict] = {}
         """Recorded inputs of each done plan step whose value is drawn, by step name."""
         self.points: list[np.ndarray] = []
@@ -203,16 +215,18 @@ class TabView:
             f"**glossplan** · plan `{self.session_id}` · lengths in mm. A plan saved earlier "
             "opens by its code (Come back to a plan)."
         )
-        # in pieces that wrap in the panel (one 60-character word ran out of it); pasted back,
-        # the spaces between them do not count
-        pieces = " ".join(
-            f"`{self.plan_code[i : i + 20]}`" for i in range(0, len(self.plan_code), 20)
+        earlier = (
+            " The plans this tab showed before it, the latest first: "
+            + "; ".join(_code_pieces(c) for c in self.earlier_codes)
+            + "."
+            if self.earlier_codes
+            else ""
         )
         self.panel.plan_code.content = (
-            f"This plan's code: {pieces}. It is saved as each step completes (the clicked "
-            "points and the volume's settings once you press Resect); after a reload of the "
-            "page or a restart of the planner, paste the code below to come back to it. Keep "
-            "it to yourself: it opens the plan."
+            f"This plan's code: {_code_pieces(self.plan_code)}. It is saved as each step "
+            "completes (the clicked points and the volume's settings once you press Resect); "
+            "after a reload of the page or a restart of the planner, paste the code below to "
+            f"come back to it. Keep it to yourself: it opens the plan.{earlier}"
         )
 
     # running things
@@ -362,6 +376,8 @@ class TabView:
                 self._show_latest_postop()
                 self._show_outcome()
         self._state = self._session_state()
+        if status == "done":  # the plan's own line (a loaded plan's kept "loading · done")
+            self._show_plan_line()
         self._update_controls()
 
     # the plan
@@ -1348,7 +1364,12 @@ class TabView:
 
     def _switch_to(self, session: Session, session_id: str, code: str) -> None:
         """Show ``session`` (its plan code ``code``) instead of this tab's session, which
-        stays as it is, saved: the drawn steps and the draft go, the other's are drawn."""
+        stays as it is, saved: the drawn steps and the draft go, the other's are drawn. The
+        panel lists the codes of the plans this tab showed before (a surgeon who had not
+        kept the code of the plan before a load could not come back to it)."""
+        self.earlier_codes = [self.plan_code] + [
+            c for c in self.earlier_codes if c not in (self.plan_code, code)
+        ][: EARLIER_CODES - 1]
         self._unsubscribe()
         for name in reversed(list(self.drawn)):
             DRAWERS[name].clear(self, self.drawn.pop(name))
@@ -1388,8 +1409,8 @@ class TabView:
             job = event["job"]  # (its own key: a job event of the plan shown, posted as
             # "job", would take the place of the load's last one, and the tab stay busy)
             self.painter.post("load-job", lambda: self._show_load_job(pending, job))
-        elif kind == "frame":
-            self._on_event(event)  # the loaded plan's suture frames stream here meanwhile
+        # (its suture frames are not drawn: over the plan shown they mixed two plans, the
+        # loaded plan's suture over the shown plan's wound)
 
     def _show_load_job(self, pending: _PendingLoad, job: dict) -> None:
         if self._pending_load is not pending:
@@ -1400,17 +1421,16 @@ class TabView:
         self._pending_load = None
         pending.unsubscribe()
         self._state = None
+        self._show_job(job)  # a failed or cancelled one says the plan shown was kept: it was
         if job["status"] != "done":
-            self._show_job(job)  # says the plan shown before was kept: it was
+            self._show_plan_line()  # (the line kept the load's words)
             return
-        before = self.plan_code
         self._switch_to(pending.session, pending.session_id, pending.code)
-        self._show_job(job)
-        self.notify(
+        self.client.add_notification(  # kept up: it says where the plan before went
             f"Loaded {pending.name} as a new plan",
-            "It has its own plan code (see the panel). The plan shown before is unchanged "
-            f"and stays saved under its code: {before}",
-            error=False,
+            "It has its own plan code. The plan shown before is unchanged and stays saved: "
+            "its code is under Come back to a plan.",
+            color="blue",
         )
 
     def _save_plan(self, client: viser.ClientHandle) -> None:
