@@ -418,13 +418,11 @@ def muscle_setup(args, material) -> SimulationSetup:
     if args.excitations is not None:
         from sim.muscles.schedule import read_schedule
 
+        schedule = read_schedule(args.excitations)  # (its own errors name the file)
         try:
-            read_schedule(args.excitations).validate(tm.bundle_names)
-        except ExcitationError as exc:  # (read_schedule's own errors name the file already)
-            text = str(exc)
-            raise ExcitationError(
-                text if text.startswith(str(args.excitations)) else f"{args.excitations}: {text}"
-            ) from None
+            schedule.validate(tm.bundle_names)
+        except ExcitationError as exc:
+            raise ExcitationError(f"{args.excitations}: {exc}") from None
     model = fe_model(tm, u, not args.no_gravity, material)
     label = (
         "reference hex mesh (Buchaillard 2009), string muscles"
